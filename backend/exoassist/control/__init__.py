@@ -1,0 +1,29 @@
+"""Force controllers sharing one step interface (see :mod:`exoassist.control.base`)."""
+
+from .base import (
+    ControlContext,
+    Controller,
+    ControllerConfig,
+    ControllerError,
+    Observation,
+    Preview,
+    clip,
+    controller_class,
+    controller_names,
+    make_controller,
+    param,
+)
+
+__all__ = [
+    "ControlContext",
+    "Controller",
+    "ControllerConfig",
+    "ControllerError",
+    "Observation",
+    "Preview",
+    "clip",
+    "controller_class",
+    "controller_names",
+    "make_controller",
+    "param",
+]
