@@ -78,6 +78,11 @@ class Observation:
     preview: Preview
 
 
+def choice(default: str, options: tuple[str, ...], *, doc: str = "") -> Any:
+    """A configuration field taking one of ``options`` (never tuned)."""
+    return dataclasses.field(default=default, metadata={"options": options, "doc": doc, "tune": False})
+
+
 def param(default: float, lo: float, hi: float, *, unit: str = "", doc: str = "", tune: bool = True,
           log: bool = False, integer: bool = False) -> Any:
     """A controller configuration field with its allowed range [lo, hi] (checked) and tuning hints."""
@@ -96,6 +101,10 @@ class ControllerConfig:
             v = getattr(self, f.name)
             meta = f.metadata
             if not meta:
+                continue
+            if "options" in meta:
+                if v not in meta["options"]:
+                    raise ControllerError(f"{f.name}: must be one of {', '.join(meta['options'])}, got {v!r}")
                 continue
             if isinstance(v, bool) and not isinstance(f.default, bool):
                 raise ControllerError(f"{f.name}: must be a number, got {v!r}")
