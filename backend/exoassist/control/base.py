@@ -165,7 +165,8 @@ class Controller(ABC):
         self.ctx = ctx
 
     def reset(self) -> None:
-        """Forget the past (integrators, warm starts) at the start of a run."""
+        """Forget the past (integrators, warm starts) at the start of a run; nothing by default."""
+        return None
 
     @abstractmethod
     def make_step(self, obs: Observation) -> float:

@@ -12,7 +12,7 @@ Units: angles in rad, lengths in m, forces in N, torques in N m, time in s.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import casadi as ca
 
@@ -21,21 +21,10 @@ from .params import PARAM_NAMES
 Expr = Any  # casadi.SX | casadi.MX | float
 
 
-class ParamLike(Protocol):
-    I_p: Expr
-    B_p: Expr
-    m_p: Expr
-    L_gp: Expr
-    g: Expr
-    d_1: Expr
-    d_2: Expr
-    K_s: Expr
-    B_s: Expr
-    M_m: Expr
-    B_m: Expr
-    F_cm: Expr
-    F_m_min: Expr
-    F_m_max: Expr
+#: Anything with the parameters as attributes: a :class:`Parameters` (numbers) or a
+#: :class:`SymbolicParameters` (CasADi symbols).  Kept as ``Any`` because the same code
+#: serves floats and symbols.
+ParamLike = Any
 
 
 @dataclass(frozen=True)
@@ -45,7 +34,7 @@ class SymbolicParameters:
     vec: Any
 
     @classmethod
-    def sym(cls, name: str = "p", kind: type = ca.SX) -> SymbolicParameters:
+    def sym(cls, name: str = "p", kind: Any = ca.SX) -> SymbolicParameters:
         return cls(kind.sym(name, len(PARAM_NAMES)))
 
     def __getattr__(self, key: str) -> Expr:
