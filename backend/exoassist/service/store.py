@@ -20,14 +20,15 @@ Design
 * The metrics of a run (rms error, ISE, ...) are updated in the same transaction as its
   samples, so a run interrupted by a crash still lists metrics that match exactly the
   samples that survived.
-* ``PRAGMA synchronous=NORMAL`` (the default here): in WAL mode a commit is then a
-  ``write()`` into the WAL without an ``fsync``.  That is durable against a crash of the
-  process (``kill -9``, an exception, the OOM killer): the data is in the OS page cache
-  and SQLite recovers it on the next open.  Only a power loss or kernel crash can lose the
-  commits since the last checkpoint, and the database stays consistent even then.
-  ``synchronous="FULL"`` (an ``fsync`` per commit, i.e. 4 a second) buys power-loss
-  durability of every commit; it costs the writer thread an fsync per commit and never
-  the event loop.
+* ``PRAGMA synchronous=FULL`` (the default here): every commit fsyncs the WAL, so a
+  committed sample survives a power loss or kernel crash too, not only a crash of the
+  process.  It is affordable because commits are few (4 a second) and happen in the writer
+  thread, never on the event loop: measured on this machine's ext4 disk, a commit of 30 runs
+  x 50 samples takes 1.8 ms median with FULL against 1.3 ms with NORMAL
+  (``benchmarks/bench_store.py``).  ``synchronous="NORMAL"`` (no fsync per commit, the usual
+  WAL choice) is durable against ``kill -9`` as well, since the WAL is already written to the
+  OS; it can only lose the commits since the last checkpoint on a power loss, and the file
+  stays consistent either way.  Pick it on a disk where fsync is slow.
 * The writer holds an exclusive ``flock`` on ``<db>.lock`` (released by the kernel if the
   process dies), so two servers never record into the same file.  Opening the store for
   writing marks every run still ``running`` from a previous process as ``interrupted``.
@@ -270,7 +271,7 @@ class RunStore:
         path_or_dir: str | os.PathLike[str] | None = None,
         *,
         flush_interval: float = DEFAULT_FLUSH_INTERVAL,
-        synchronous: Literal["NORMAL", "FULL"] = "NORMAL",
+        synchronous: Literal["NORMAL", "FULL"] = "FULL",
         readonly: bool = False,
     ) -> None:
         fi = _finite_number(flush_interval, "flush_interval")
@@ -283,6 +284,7 @@ class RunStore:
         self.readonly = readonly
         self._lock = threading.Lock()
         self._open: dict[int, _OpenRun] = {}
+        self._uncommitted: set[int] = set()  # started here, not yet in the database
         self._closed = False
         self._queue: queue.SimpleQueue[tuple[Any, ...] | _Barrier] = queue.SimpleQueue()
         self._error: BaseException | None = None
@@ -395,6 +397,7 @@ class RunStore:
             run_id = self._next_id
             self._next_id += 1
             self._open[run_id] = _OpenRun()
+            self._uncommitted.add(run_id)
             self._queue.put(("start", run_id, session_id, t0, text, control_period))
         return run_id
 
@@ -464,6 +467,14 @@ class RunStore:
         """Whether ``run_id`` still accepts samples in this process."""
         with self._lock:
             return run_id in self._open
+
+    def _commit_started(self, run_id: int | None = None) -> None:
+        """Flush if a run started here (``run_id``, or any) is not in the database yet, so that
+        a run is listed as soon as :meth:`start_run` has returned."""
+        with self._lock:
+            waiting = bool(self._uncommitted) if run_id is None else run_id in self._uncommitted
+        if waiting:
+            self.flush()
 
     def flush(self, timeout: float | None = 30.0) -> None:
         """Block until everything queued so far is committed (StoreError if the disk failed)."""
@@ -619,7 +630,10 @@ class RunStore:
             return exc
         self._error = None
         for op in ops:
-            if op[0] == "finish":
+            if op[0] == "start":
+                with self._lock:
+                    self._uncommitted.discard(op[1])
+            elif op[0] == "finish":
                 changed.pop(op[1], None)
                 self._wruns.pop(op[1], None)
         self._wruns.update(changed)
@@ -640,6 +654,7 @@ class RunStore:
     def list_runs(self, session: str | None = None, limit: int | None = None, offset: int = 0) -> list[dict[str, Any]]:
         """Runs, newest first (optionally of one ``session``): dicts with id, session, status,
         started_at, ended_at, updated_at, settings, metrics, n_samples, t_end."""
+        self._commit_started()
         sql = f"SELECT {_RUN_FIELDS} FROM runs"
         args: list[Any] = []
         if session is not None:
@@ -653,18 +668,14 @@ class RunStore:
     def get_run(self, run_id: int) -> dict[str, Any]:
         """One run (as in :meth:`list_runs`) with its ``settings_history``; UnknownRunError if none."""
         run_id = _run_id(run_id)
-        for attempt in range(2):
-            with self._reader() as conn:
-                row = conn.execute(f"SELECT {_RUN_FIELDS} FROM runs WHERE id = ?", (run_id,)).fetchone()
-                if row is not None:
-                    d = _run_dict(row)
-                    d["settings_history"] = _history(conn, run_id)
-                    return d
-            if attempt == 0 and self.is_open(run_id):
-                self.flush()  # started here but not committed yet
-            else:
-                break
-        raise UnknownRunError(run_id)
+        self._commit_started(run_id)
+        with self._reader() as conn:
+            row = conn.execute(f"SELECT {_RUN_FIELDS} FROM runs WHERE id = ?", (run_id,)).fetchone()
+            if row is None:
+                raise UnknownRunError(run_id)
+            d = _run_dict(row)
+            d["settings_history"] = _history(conn, run_id)
+            return d
 
     def settings_history(self, run_id: int) -> list[dict[str, Any]]:
         """The settings changes of a run, in order: dicts ``{"t": s, "settings": {...}}``."""
@@ -702,11 +713,10 @@ class RunStore:
         """The run's chunks in order, read a page at a time (short read transactions, so
         checkpoints are never held back by a slow download).  UnknownRunError at the call."""
         run_id = _run_id(run_id)
+        self._commit_started(run_id)
         with self._reader() as conn:
             if conn.execute("SELECT 1 FROM runs WHERE id = ?", (run_id,)).fetchone() is None:
-                if not self.is_open(run_id):
-                    raise UnknownRunError(run_id)
-                self.flush()
+                raise UnknownRunError(run_id)
 
         def gen() -> Iterator[FloatArray]:
             k = 0
