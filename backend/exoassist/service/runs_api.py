@@ -11,8 +11,8 @@ Wiring (the app owns the store)::
 The routes read the store through the dependency :func:`get_store`, which returns
 ``request.app.state.store``; tests may use ``app.dependency_overrides[runs_api.get_store]``.
 The handlers are plain ``def`` so FastAPI runs them in its thread pool: SQLite reads never
-block the event loop.  What is listed lags the live sessions by at most the store's flush
-interval (0.25 s).
+block the event loop.  A read first commits what the sessions have queued, so it shows every
+sample recorded before the request.
 """
 
 from __future__ import annotations

@@ -33,9 +33,9 @@ Design
   process dies), so two servers never record into the same file.  Opening the store for
   writing marks every run still ``running`` from a previous process as ``interrupted``.
 * Reads open their own short-lived connection per call, so they run concurrently with
-  the writer (WAL readers never block the writer nor wait for it).  Reads see what has
-  been committed, i.e. they lag the callers by at most ``flush_interval``; call
-  :meth:`RunStore.flush` first to read your own writes.
+  the writer (WAL readers never block the writer nor wait for it).  A read first commits
+  what is queued (a few ms at most; reads are for the API's thread pool, not the event
+  loop), so it sees everything written before the call.
 
 Time: ``started_at``/``ended_at``/``updated_at`` are Unix times [s]; ``t`` is simulation time [s].
 """
@@ -60,6 +60,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..sim.columns import COLUMNS, INDEX
+from ..sim.metrics import SATURATION_TOLERANCE
 
 log = logging.getLogger(__name__)
 
@@ -84,8 +85,8 @@ RUN_STATUSES: tuple[str, ...] = ("running", "finished", "stopped", "interrupted"
 
 #: The metrics computed from the stored samples (the same definitions for every run).
 STANDARD_METRICS: tuple[str, ...] = (
-    "n_samples", "t_end", "rms_error", "max_abs_error", "ise", "max_abs_F_m", "rms_tau_h", "rms_tau_req",
-    "effort_saved",
+    "n_samples", "t_end", "rms_error", "max_abs_error", "ise", "max_abs_F_m", "rms_F_m", "saturated_fraction",
+    "rms_tau_h", "rms_tau_req", "effort_saved",
 )
 
 _SCHEMA = f"""
@@ -176,8 +177,15 @@ def _finite_number(value: object, what: str) -> float:
 
 @dataclass
 class _Accumulator:
-    """Running sums over a run's samples, from which the standard metrics follow."""
+    """Running sums over a run's samples, from which the standard metrics follow.
 
+    The definitions are those of :mod:`exoassist.sim.metrics` (``exoassist reproduce``):
+    ISE = sum e_k^2 T (Eq. 24, rectangle rule of the zero-order hold), T the control period
+    if known, else the mean sample spacing; saturated_fraction needs the force limits.
+    """
+
+    control_period: float | None = None
+    F_m_limits: tuple[float, float] | None = None
     n: int = 0
     t_first: float = 0.0
     t_last: float = 0.0
@@ -186,10 +194,16 @@ class _Accumulator:
     max_abs_F_m: float = 0.0
     sum_tau_h2: float = 0.0
     sum_tau_req2: float = 0.0
+    sum_F_m2: float = 0.0
+    n_saturated: int = 0
 
     def add(self, rows: FloatArray) -> None:
         if rows.shape[0] == 0:
             return
+        with np.errstate(over="ignore", invalid="ignore"):  # absurd but finite samples: see metrics()
+            self._add(rows)
+
+    def _add(self, rows: FloatArray) -> None:
         e = rows[:, INDEX["error"]]
         if self.n == 0:
             self.t_first = float(rows[0, 0])
@@ -197,17 +211,26 @@ class _Accumulator:
         self.t_last = float(rows[-1, 0])
         self.sum_e2 += float(np.dot(e, e))
         self.max_abs_e = max(self.max_abs_e, float(np.max(np.abs(e))))
-        self.max_abs_F_m = max(self.max_abs_F_m, float(np.max(np.abs(rows[:, INDEX["F_m"]]))))
+        F_m = rows[:, INDEX["F_m"]]
+        self.max_abs_F_m = max(self.max_abs_F_m, float(np.max(np.abs(F_m))))
+        self.sum_F_m2 += float(np.dot(F_m, F_m))
+        if self.F_m_limits is not None:
+            lo, hi = self.F_m_limits
+            tol = SATURATION_TOLERANCE * (hi - lo)
+            self.n_saturated += int(np.count_nonzero((F_m <= lo + tol) | (F_m >= hi - tol)))
         th, tr = rows[:, INDEX["tau_h"]], rows[:, INDEX["tau_req"]]
         self.sum_tau_h2 += float(np.dot(th, th))
         self.sum_tau_req2 += float(np.dot(tr, tr))
 
-    def metrics(self, control_period: float | None = None) -> dict[str, float | int]:
-        """The standard metrics [N, N^2 s, N m]; ISE = sum e_k^2 T (Eq. 24, sample and hold)."""
+    def metrics(self) -> dict[str, float | int]:
+        """The standard metrics (:data:`STANDARD_METRICS`) [s, N, N^2 s, N m]; a metric that
+        overflows (samples near 1e308) is left out rather than stored as infinity."""
         out: dict[str, float | int] = {"n_samples": self.n}
         if self.n == 0:
             return out
-        T = (self.t_last - self.t_first) / (self.n - 1) if self.n > 1 else control_period
+        T = self.control_period
+        if T is None and self.n > 1:
+            T = (self.t_last - self.t_first) / (self.n - 1)
         rms_h = math.sqrt(self.sum_tau_h2 / self.n)
         rms_req = math.sqrt(self.sum_tau_req2 / self.n)
         out.update(
@@ -215,21 +238,25 @@ class _Accumulator:
             rms_error=math.sqrt(self.sum_e2 / self.n),
             max_abs_error=self.max_abs_e,
             max_abs_F_m=self.max_abs_F_m,
+            rms_F_m=math.sqrt(self.sum_F_m2 / self.n),
             rms_tau_h=rms_h,
             rms_tau_req=rms_req,
         )
         if T is not None:
             out["ise"] = self.sum_e2 * T
+        if self.F_m_limits is not None:
+            out["saturated_fraction"] = self.n_saturated / self.n
         if rms_req > 0.0:
             out["effort_saved"] = 1.0 - rms_h / rms_req
-        return out
+        return {k: v for k, v in out.items() if math.isfinite(v)}
 
 
-def compute_metrics(samples: FloatArray, control_period: float | None = None) -> dict[str, float | int]:
+def compute_metrics(samples: ArrayLike, control_period: float | None = None,
+                    F_m_limits: tuple[float, float] | None = None) -> dict[str, float | int]:
     """The standard metrics of an (n, 13) sample array, as the store records them."""
-    acc = _Accumulator()
+    acc = _Accumulator(control_period, F_m_limits)
     acc.add(np.asarray(samples, dtype=np.float64).reshape(-1, NCOL))
-    return acc.metrics(control_period)
+    return acc.metrics()
 
 
 @dataclass
@@ -238,7 +265,6 @@ class _WriterRun:
 
     acc: _Accumulator = field(default_factory=_Accumulator)
     seq: int = 0  # settings changes written
-    control_period: float | None = None
     extra: dict[str, float | int] = field(default_factory=dict)
 
 
@@ -284,7 +310,6 @@ class RunStore:
         self.readonly = readonly
         self._lock = threading.Lock()
         self._open: dict[int, _OpenRun] = {}
-        self._uncommitted: set[int] = set()  # started here, not yet in the database
         self._closed = False
         self._queue: queue.SimpleQueue[tuple[Any, ...] | _Barrier] = queue.SimpleQueue()
         self._error: BaseException | None = None
@@ -383,22 +408,37 @@ class RunStore:
         if self._closed:
             raise StoreError("the run store is read-only" if self.readonly else "the run store is closed")
 
-    def start_run(self, session_id: str, settings: Mapping[str, Any], started_at: float | None = None) -> int:
-        """Begin a run of session ``session_id`` with ``settings`` (a JSON object; a numeric
-        ``control_period`` [s] in it is used for the ISE of one-sample runs); the new run id."""
+    def start_run(self, session_id: str, settings: Mapping[str, Any], started_at: float | None = None, *,
+                  control_period: float | None = None, F_m_limits: tuple[float, float] | None = None) -> int:
+        """Begin a run of session ``session_id`` with ``settings`` (a JSON object); the new run id.
+
+        ``started_at``: Unix time [s] (default now).  ``control_period`` [s] makes the ISE exact
+        (default: the ``control_period`` in ``settings``, else the mean sample spacing);
+        ``F_m_limits`` (F_m_min, F_m_max) [N] adds ``saturated_fraction`` to the metrics.
+        """
         if not isinstance(session_id, str) or not 0 < len(session_id) <= MAX_SESSION_LEN:
             raise ValueError(f"session id must be a string of 1-{MAX_SESSION_LEN} characters")
         text = _json(settings, "settings")
         t0 = time.time() if started_at is None else _finite_number(started_at, "started_at")
         cp = settings.get("control_period")
-        control_period = float(cp) if isinstance(cp, (int, float)) and not isinstance(cp, bool) and cp > 0 else None
+        if control_period is None and isinstance(cp, (int, float)) and not isinstance(cp, bool):
+            control_period = cp
+        if control_period is not None:
+            control_period = _finite_number(control_period, "control_period")
+            if control_period <= 0:
+                raise ValueError(f"control_period must be positive, got {control_period}")
+        limits: tuple[float, float] | None = None
+        if F_m_limits is not None:
+            lo, hi = (_finite_number(v, "F_m_limits") for v in F_m_limits)
+            if not lo < hi:
+                raise ValueError(f"F_m_limits must satisfy F_m_min < F_m_max, got ({lo}, {hi})")
+            limits = (lo, hi)
         with self._lock:
             self._check_writable()
             run_id = self._next_id
             self._next_id += 1
             self._open[run_id] = _OpenRun()
-            self._uncommitted.add(run_id)
-            self._queue.put(("start", run_id, session_id, t0, text, control_period))
+            self._queue.put(("start", run_id, session_id, t0, text, _Accumulator(control_period, limits)))
         return run_id
 
     def append(self, run_id: int, rows: ArrayLike) -> None:
@@ -468,13 +508,15 @@ class RunStore:
         with self._lock:
             return run_id in self._open
 
-    def _commit_started(self, run_id: int | None = None) -> None:
-        """Flush if a run started here (``run_id``, or any) is not in the database yet, so that
-        a run is listed as soon as :meth:`start_run` has returned."""
-        with self._lock:
-            waiting = bool(self._uncommitted) if run_id is None else run_id in self._uncommitted
-        if waiting:
+    def _sync(self) -> None:
+        """Before a read: commit what was queued so far (read your own writes).  If the disk
+        fails, the read goes on with what is committed."""
+        if self._closed or self._thread is None:
+            return
+        try:
             self.flush()
+        except StoreError as exc:
+            log.warning("%s: reading without the latest samples: %s", self.path, exc)
 
     def flush(self, timeout: float | None = 30.0) -> None:
         """Block until everything queued so far is committed (StoreError if the disk failed)."""
@@ -590,7 +632,7 @@ class RunStore:
             n_rows += rows.shape[0]
 
         def update(run_id: int, s: _WriterRun, now: float) -> None:
-            m = {**s.extra, **s.acc.metrics(s.control_period)}
+            m = {**s.extra, **s.acc.metrics()}
             conn.execute("UPDATE runs SET metrics=?, n_samples=?, t_end=?, updated_at=? WHERE id=?",
                          (json.dumps(m, allow_nan=False), s.acc.n, s.acc.t_last if s.acc.n else None, now, run_id))
 
@@ -602,11 +644,11 @@ class RunStore:
                     if kind == "rows":
                         buffers.setdefault(op[1], []).append(op[2])
                     elif kind == "start":
-                        _, run_id, session, t0, text, cp = op
+                        _, run_id, session, t0, text, acc = op
                         conn.execute("INSERT INTO runs (id, session, status, started_at, updated_at, settings, "
                                      "metrics) VALUES (?, ?, 'running', ?, ?, ?, '{\"n_samples\":0}')",
                                      (run_id, session, t0, now, text))
-                        changed[run_id] = _WriterRun(control_period=cp)
+                        changed[run_id] = _WriterRun(acc=replace(acc))
                     elif kind == "settings":
                         _, run_id, t, text = op
                         s = state(run_id)
@@ -630,10 +672,7 @@ class RunStore:
             return exc
         self._error = None
         for op in ops:
-            if op[0] == "start":
-                with self._lock:
-                    self._uncommitted.discard(op[1])
-            elif op[0] == "finish":
+            if op[0] == "finish":
                 changed.pop(op[1], None)
                 self._wruns.pop(op[1], None)
         self._wruns.update(changed)
@@ -654,7 +693,7 @@ class RunStore:
     def list_runs(self, session: str | None = None, limit: int | None = None, offset: int = 0) -> list[dict[str, Any]]:
         """Runs, newest first (optionally of one ``session``): dicts with id, session, status,
         started_at, ended_at, updated_at, settings, metrics, n_samples, t_end."""
-        self._commit_started()
+        self._sync()
         sql = f"SELECT {_RUN_FIELDS} FROM runs"
         args: list[Any] = []
         if session is not None:
@@ -668,7 +707,7 @@ class RunStore:
     def get_run(self, run_id: int) -> dict[str, Any]:
         """One run (as in :meth:`list_runs`) with its ``settings_history``; UnknownRunError if none."""
         run_id = _run_id(run_id)
-        self._commit_started(run_id)
+        self._sync()
         with self._reader() as conn:
             row = conn.execute(f"SELECT {_RUN_FIELDS} FROM runs WHERE id = ?", (run_id,)).fetchone()
             if row is None:
@@ -713,7 +752,7 @@ class RunStore:
         """The run's chunks in order, read a page at a time (short read transactions, so
         checkpoints are never held back by a slow download).  UnknownRunError at the call."""
         run_id = _run_id(run_id)
-        self._commit_started(run_id)
+        self._sync()
         with self._reader() as conn:
             if conn.execute("SELECT 1 FROM runs WHERE id = ?", (run_id,)).fetchone() is None:
                 raise UnknownRunError(run_id)
