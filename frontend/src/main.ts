@@ -1,0 +1,344 @@
+/**
+ * The exoassist live dashboard: wires the stream, the charts, the controls, the metrics, the
+ * recorded runs and the 3D view together.
+ */
+import "uplot/dist/uPlot.min.css";
+import "./styles.css";
+import { ApiError, api } from "./api";
+import { LiveCharts } from "./charts";
+import { COLUMNS, DEFAULT_F_M_LIMITS } from "./columns";
+import { ContiguityChecker } from "./contiguity";
+import { Controls } from "./controls";
+import type { ControllerInfo, SessionState } from "./generated/wire";
+import { metricsOfRing } from "./metrics";
+import { ColumnRing } from "./ring";
+import { RunsPanel } from "./runs";
+import { type Batch, type Link, SessionStream } from "./stream";
+import { askToken, getToken, onTokenChange, setToken } from "./token";
+import { viewerUrl } from "./viewer";
+
+const $ = (id: string): HTMLElement => document.getElementById(id) as HTMLElement;
+
+/** 2^16 samples: 60 s at up to ~1 kHz (the default control period is 5 ms: 12 000 samples). */
+const RING_CAPACITY = 1 << 16;
+
+function fmt(v: number | null | undefined, digits: number): string {
+  return v === null || v === undefined || !Number.isFinite(v) ? "–" : v.toFixed(digits);
+}
+
+class Dashboard {
+  private readonly ring = new ColumnRing(COLUMNS, RING_CAPACITY);
+  private readonly checker = new ContiguityChecker();
+  private readonly charts: LiveCharts;
+  private readonly controls: Controls;
+  private readonly runs = new RunsPanel();
+  private stream: SessionStream | null = null;
+  private sessionId = "default";
+  private state: SessionState | null = null;
+  private received = 0;
+  private batches = 0;
+  private resyncs = 0;
+  private lastBatchAt = 0;
+  private gapMs: number[] = [];
+  private rateWindow: { at: number; n: number }[] = [];
+  private lastMetrics = 0;
+  private bannerTimer: number | null = null;
+
+  constructor() {
+    this.charts = new LiveCharts($("charts"), this.ring);
+    this.charts.onFrame = (start, end) => this.frame(start, end);
+    this.controls = new Controls({
+      patch: (p) => api.patch(this.sessionId, p),
+      reset: async () => {
+        await api.reset(this.sessionId);
+      },
+      step: async () => {
+        await api.step(this.sessionId);
+      },
+      fail: (m) => this.flash(m),
+    });
+    const win = $("window") as HTMLInputElement;
+    const saved = Number(localStorage.getItem("exoassist.window"));
+    if (saved >= 5 && saved <= 60) win.value = String(saved);
+    const setWindow = (): void => {
+      this.charts.windowSeconds = Number(win.value);
+      ($("window-out") as HTMLOutputElement).value = `${win.value} s`;
+      localStorage.setItem("exoassist.window", win.value);
+      this.charts.markDirty();
+    };
+    win.addEventListener("input", setWindow);
+    setWindow();
+    $("session-select").addEventListener("change", (ev) => this.switchTo((ev.target as HTMLSelectElement).value));
+    $("session-new").addEventListener("click", () => void this.createSession());
+    $("session-delete").addEventListener("click", () => void this.deleteSession());
+    $("access").addEventListener("click", () => void this.accessClicked());
+    onTokenChange(() => this.showAccess());
+    window.addEventListener("hashchange", () => {
+      const id = this.hashSession();
+      if (id !== this.sessionId) this.switchTo(id);
+    });
+    window.setInterval(() => this.tickStats(), 500);
+  }
+
+  async boot(): Promise<void> {
+    this.showAccess();
+    void this.loadControllers();
+    void this.setupViewer();
+    this.runs.start(10);
+    await this.refreshSessions();
+    this.switchTo(this.hashSession());
+  }
+
+  private hashSession(): string {
+    const m = /session=([^&]+)/.exec(location.hash);
+    return m ? decodeURIComponent(m[1] as string) : "default";
+  }
+
+  private async loadControllers(): Promise<void> {
+    try {
+      const res = await fetch("/api/controllers", { cache: "no-store" });
+      if (!res.ok) throw new Error(`HTTP ${res.status}`);
+      const list = (await res.json()) as ControllerInfo[] | string[];
+      const infos = list.map((c) => (typeof c === "string" ? { name: c, fields: [] } : c));
+      this.controls.setControllers(infos);
+    } catch {
+      this.controls.setControllers(["nmpc", "pid", "none"].map((name) => ({ name, fields: [] })));
+    }
+  }
+
+  /** The viser view: same host as the page, port from the server (/api/config or /api/health). */
+  private async setupViewer(): Promise<void> {
+    const frame = $("viewer") as HTMLIFrameElement;
+    const open = $("viewer-open") as HTMLAnchorElement;
+    const info: Record<string, unknown> = {};
+    for (const get of [api.config, api.health]) {
+      try {
+        Object.assign(info, await get());
+        if (typeof info.viser_port === "number" || typeof info.viewer_url === "string") break;
+      } catch {
+        // try the next source
+      }
+    }
+    const limits = info.F_m_limits as { min?: unknown; max?: unknown } | undefined;
+    const lo = typeof info.F_m_min === "number" ? info.F_m_min : limits?.min;
+    const hi = typeof info.F_m_max === "number" ? info.F_m_max : limits?.max;
+    if (typeof lo === "number" && typeof hi === "number" && lo < hi) this.charts.limits = { min: lo, max: hi };
+    else this.charts.limits = { ...DEFAULT_F_M_LIMITS };
+    const url = viewerUrl(location, info);
+    frame.src = url;
+    open.href = url;
+    frame.dataset.url = url;
+  }
+
+  private async refreshSessions(): Promise<void> {
+    const sel = $("session-select") as HTMLSelectElement;
+    let ids: string[] = ["default"];
+    try {
+      const res = await api.sessions();
+      const list = Array.isArray(res) ? res : res.sessions;
+      ids = list.map((s) => (typeof s === "string" ? s : s.id));
+    } catch {
+      // keep "default"
+    }
+    if (!ids.includes(this.sessionId)) ids.push(this.sessionId);
+    sel.replaceChildren(
+      ...ids.map((id) => {
+        const o = document.createElement("option");
+        o.value = id;
+        o.textContent = id === "default" ? "default (shared demo)" : id;
+        return o;
+      }),
+    );
+    sel.value = this.sessionId;
+  }
+
+  switchTo(id: string): void {
+    this.stream?.stop();
+    this.sessionId = id;
+    this.state = null;
+    this.ring.clear();
+    this.checker.forget();
+    this.received = 0;
+    this.batches = 0;
+    this.resyncs = 0;
+    this.gapMs = [];
+    this.charts.markDirty();
+    const sel = $("session-select") as HTMLSelectElement;
+    if (![...sel.options].some((o) => o.value === id)) void this.refreshSessions();
+    sel.value = id;
+    const want = id === "default" ? "" : `#session=${encodeURIComponent(id)}`;
+    if (location.hash !== want) history.replaceState(null, "", want || location.pathname);
+    ($("export") as HTMLAnchorElement).href = api.exportUrl(id);
+    ($("session-delete") as HTMLButtonElement).disabled = id === "default";
+    this.runs.currentSession = id;
+    api.session(id).then(
+      (s) => {
+        if (this.sessionId === id) this.applyState(s);
+      },
+      (x: unknown) => {
+        if (x instanceof ApiError && x.status === 404) this.flash(`session ${id} does not exist`);
+      },
+    );
+    this.stream = new SessionStream(id, {
+      samples: (b) => this.onSamples(b),
+      state: (s) => this.applyState(s),
+      error: (m) => this.flash(m),
+      link: (l, d) => this.showLink(l, d),
+      connected: () => this.checker.connected(),
+    });
+    this.stream.start();
+  }
+
+  private onSamples(b: Batch): void {
+    const now = performance.now();
+    if (this.lastBatchAt > 0) this.gapMs.push(now - this.lastBatchAt);
+    if (this.gapMs.length > 400) this.gapMs.splice(0, this.gapMs.length - 400);
+    this.lastBatchAt = now;
+    const check = this.checker.check(b.run, b.k0, b.n);
+    if (check.verdict !== "append") {
+      this.ring.clear();
+      if (check.resync) this.resyncs++;
+      if (check.verdict === "gap") console.warn(`exoassist: ${check.missing} samples missing before k0=${b.k0}`);
+      if (check.verdict === "repeat") console.warn(`exoassist: ${check.missing} samples repeated at k0=${b.k0}`);
+    }
+    this.ring.append(b.data, b.n);
+    this.received += b.n;
+    this.batches++;
+    this.rateWindow.push({ at: now, n: b.n });
+    this.charts.markDirty();
+  }
+
+  private applyState(s: SessionState): void {
+    if (s.id !== this.sessionId) return;
+    this.state = s;
+    this.controls.apply(s);
+    $("sim-t").textContent = fmt(s.t, 2);
+    $("run-no").textContent = String(s.run);
+    $("run-status").textContent = s.status;
+    $("run-status").className = s.status === "error" ? "fault" : "";
+    const ev = Object.entries(s.events ?? {}).filter(([, v]) => typeof v === "number" && v !== 0);
+    $("v-events").textContent = ev.length ? ev.map(([k, v]) => `${k} ${v}`).join(", ") : "none";
+    $("v-events").title = Object.entries(s.events ?? {})
+      .map(([k, v]) => `${k}: ${v}`)
+      .join("\n");
+    if (s.status === "error") this.banner(`Session ${s.id} stopped: ${s.error ?? "error"}. Reset to start a new run.`);
+    else if ($("banner").dataset.kind === "session") this.banner(null);
+    this.runs.currentRun = s.run;
+  }
+
+  /** Per drawn frame: latest values, and the window metrics at most 4 times a second. */
+  private frame(start: number, end: number): void {
+    const r = this.ring;
+    if (r.length > 0) {
+      $("v-F_sr").textContent = fmt(r.last("F_sr"), 1);
+      $("v-F_s").textContent = fmt(r.last("F_s"), 1);
+      $("v-F_m").textContent = fmt(r.last("F_m"), 1);
+      $("v-tau_h").textContent = fmt(r.last("tau_h"), 2);
+      $("v-phi").textContent = fmt((r.last("phi") * 180) / Math.PI, 1);
+      $("sim-t").textContent = fmt(r.last("t"), 2);
+    }
+    const now = performance.now();
+    if (now - this.lastMetrics < 250) return;
+    this.lastMetrics = now;
+    const m = metricsOfRing(r, start, end);
+    $("m-rms").textContent = fmt(m.rmsError, 1);
+    $("m-ise").textContent = fmt(m.ise, m.ise !== null && m.ise < 100 ? 2 : 0);
+    $("m-fmax").textContent = fmt(m.maxAbsFm, 0);
+    $("m-effort").textContent = fmt(m.effortSaved === null ? null : m.effortSaved * 100, 1);
+  }
+
+  private tickStats(): void {
+    const now = performance.now();
+    this.rateWindow = this.rateWindow.filter((x) => now - x.at < 2000);
+    const n = this.rateWindow.reduce((a, x) => a + x.n, 0);
+    $("s-samples").textContent = String(this.received);
+    $("s-rate").textContent = this.rateWindow.length ? (n / 2).toFixed(0) : "0";
+    const recent = this.gapMs.slice(-120);
+    if (recent.length) {
+      const sorted = [...recent].sort((a, b) => a - b);
+      const p50 = sorted[Math.floor(sorted.length / 2)] as number;
+      const max = sorted[sorted.length - 1] as number;
+      $("s-gap").textContent = `${p50.toFixed(0)} (max ${max.toFixed(0)})`;
+    }
+    const faults = this.checker.gaps + this.checker.repeats;
+    $("s-faults").textContent = `${this.checker.gaps} · ${this.checker.repeats}`;
+    $("s-faults").className = faults ? "fault" : "";
+    $("s-resyncs").textContent = String(this.resyncs);
+    $("s-reconnects").textContent = String(this.stream?.reconnects ?? 0);
+  }
+
+  private showLink(l: Link, detail: string): void {
+    const el = $("link");
+    const text: Record<Link, string> = {
+      connecting: "connecting…",
+      live: "live",
+      waiting: "reconnecting",
+      closed: "offline",
+    };
+    el.textContent = text[l];
+    el.title = detail || text[l];
+    el.dataset.state = l;
+    el.className = `pill ${l === "live" ? "pill-live" : l === "closed" ? "pill-down" : "pill-wait"}`;
+  }
+
+  private showAccess(): void {
+    const el = $("access");
+    const has = getToken() !== null;
+    el.textContent = has ? "🔑 token set" : "🔓 control";
+    el.title = has
+      ? "A control token is kept for this tab. Click to forget it."
+      : "Changes are sent without a token; if the server wants one you will be asked. Click to enter one.";
+  }
+
+  private async accessClicked(): Promise<void> {
+    if (getToken() !== null) setToken(null);
+    else await askToken("Enter the control token for this server:");
+  }
+
+  private async createSession(): Promise<void> {
+    const c = this.controls.current();
+    try {
+      const body = { ...c, ...(c.trajectory === "I" ? {} : { omega: undefined }) };
+      const created = await api.create(body);
+      await this.refreshSessions();
+      this.switchTo(created.id);
+      this.flash(`Created session ${created.id}`, "info");
+    } catch (x) {
+      this.flash(x instanceof Error ? x.message : String(x));
+    }
+  }
+
+  private async deleteSession(): Promise<void> {
+    const id = this.sessionId;
+    if (id === "default") return;
+    if (!confirm(`Delete session ${id}? Its recorded runs are kept.`)) return;
+    try {
+      await api.remove(id);
+      await this.refreshSessions();
+      this.switchTo("default");
+    } catch (x) {
+      this.flash(x instanceof Error ? x.message : String(x));
+    }
+  }
+
+  private banner(text: string | null, kind = "session"): void {
+    const b = $("banner");
+    b.hidden = text === null;
+    b.textContent = text ?? "";
+    b.dataset.kind = text === null ? "" : kind;
+    b.className = kind === "info" ? "banner info" : "banner";
+  }
+
+  /** A passing message (refused change, server error) for 6 s. */
+  private flash(text: string, kind: "error" | "info" = "error"): void {
+    if (this.state?.status === "error" && kind !== "info") return;
+    this.banner(text, kind === "info" ? "info" : "flash");
+    if (this.bannerTimer !== null) window.clearTimeout(this.bannerTimer);
+    this.bannerTimer = window.setTimeout(() => {
+      if ($("banner").dataset.kind !== "session") this.banner(null);
+    }, 6000);
+  }
+}
+
+const dash = new Dashboard();
+void dash.boot();
