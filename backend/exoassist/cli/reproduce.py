@@ -73,13 +73,13 @@ def main(args: argparse.Namespace) -> int:
     tuning = common.tuning_from(args)
     if args.duration < args.control_period:
         raise CliError(f"--duration: must be at least one control period ({args.control_period:g} s)")
-    missing = [c for c in {FIG5_CONTROLLER, *COMPARISON_CONTROLLERS} if c not in controller_names()]
-    if missing:
-        raise CliError(f"--controller: {', '.join(sorted(missing))} not available in this build")
     try:
-        out = check_output_dir(args.out)
+        out = check_output_dir(args.out, create=False)
     except OSError as exc:
         raise CliError(f"--out: cannot use {args.out} as the output directory: {exc}") from None
+    missing = [c for c in {FIG5_CONTROLLER, *COMPARISON_CONTROLLERS} if c not in controller_names()]
+    if missing:
+        raise CliError(f"controller {', '.join(sorted(missing))} not available in this build")
     runs = plan(params, tuning, args.duration, args.control_period)
     for spec in {(s.controller, s.trajectory.name): s for s in runs.values()}.values():
         try:  # refuse a bad tuning or trajectory before starting the pool
@@ -89,6 +89,10 @@ def main(args: argparse.Namespace) -> int:
             raise CliError(f"--tuning: [{spec.controller}] {exc}") from None
         except TrajectoryError as exc:
             raise CliError(f"--params: {exc}") from None
+    try:
+        check_output_dir(out, create=True)
+    except OSError as exc:
+        raise CliError(f"--out: cannot create {out}: {exc}") from None
     workers = args.workers or default_workers()
 
     def progress(done: int, total: int, key: Key) -> None:

@@ -76,12 +76,12 @@ def _compare(path: Path, runs: Mapping[tuple[str, str], FloatArray], trajectorie
         first = runs[(controllers[0], traj)]
         t = _col(first, "t")
         if what == "force":
-            ax.plot(t, _col(first, "F_sr"), color="black", lw=2.2, ls="--", label="reference F_sr (Eq. 13)", zorder=3)
+            ax.plot(t, _col(first, "F_sr"), color="0.55", lw=4.0, alpha=0.6, label="reference F_sr (Eq. 13)", zorder=1)
         for c in controllers:
             rows = runs[(c, traj)]
             st = STYLE.get(c, {"color": None, "label": c})
             col = {"force": "F_s", "error": "error", "effort": "F_m"}[what]
-            ax.plot(_col(rows, "t"), _col(rows, col), color=st["color"], lw=1.1,
+            ax.plot(_col(rows, "t"), _col(rows, col), color=st["color"], lw=1.1, zorder=2,
                     label=f"{st['label']}: " + {"force": "F_s", "error": "e = F_sr − F_s", "effort": "F_m"}[what])
         if F_limits is not None:
             for v, name in zip(F_limits, ("F_m_min", "F_m_max"), strict=True):

@@ -12,6 +12,7 @@ Each controller takes its table of the tuning (``exoassist tune``), else its own
 from __future__ import annotations
 
 import multiprocessing
+import os
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -127,13 +128,18 @@ def metrics_records(results: Mapping[Key, Result]) -> list[dict[str, Any]]:
     return recs
 
 
-def check_output_dir(path: str | Path) -> Path:
-    """Create ``path`` (and parents) if needed; raise OSError unless it is a writable directory."""
+def check_output_dir(path: str | Path, create: bool = True) -> Path:
+    """Raise OSError unless ``path`` is (or can be created as) a writable directory; create it if asked."""
     p = Path(path)
     if p.exists() and not p.is_dir():
         raise OSError(f"{p} exists and is not a directory")
-    p.mkdir(parents=True, exist_ok=True)
-    probe = p / ".exoassist-write-test"
-    probe.write_text("", encoding="utf-8")
-    probe.unlink()
+    ancestor = p
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise OSError(f"{ancestor} is not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise OSError(f"{ancestor} is not writable")
+    if create:
+        p.mkdir(parents=True, exist_ok=True)
     return p

@@ -45,6 +45,8 @@ STEP_START = 0.25
 STEP_MIN = 1e-3
 
 Progress = Callable[[int, int, float], None]
+#: Cost of one candidate run (picklable: a module-level function); +inf for a failure.
+Objective = Callable[[RunSpec], float]
 
 
 class TuningRunError(ValueError):
@@ -135,8 +137,9 @@ def default_workers() -> int:
 
 class _Tuner:
     def __init__(self, base: RunSpec, axes: Sequence[Axis], start: dict[str, Any], budget: int,
-                 pool: Executor | None, progress: Progress | None) -> None:
+                 pool: Executor | None, progress: Progress | None, objective: Objective) -> None:
         self.base, self.axes, self.start, self.budget = base, list(axes), start, budget
+        self.objective = objective
         self.pool, self.progress = pool, progress
         self.cache: dict[tuple[Any, ...], float] = {}
         self.history: list[tuple[dict[str, Any], float]] = []
@@ -170,11 +173,11 @@ class _Tuner:
         best = self.best
         if self.pool is None:
             for k, s in specs.items():
-                values[k] = evaluate(s)
+                values[k] = self.objective(s)
                 best = min(best, values[k])
                 self._tick(len(values), best)
         else:
-            futures = {self.pool.submit(evaluate, s): k for k, s in specs.items()}
+            futures = {self.pool.submit(self.objective, s): k for k, s in specs.items()}
             for fut in as_completed(futures):
                 values[futures[fut]] = fut.result()
                 best = min(best, values[futures[fut]])
@@ -217,11 +220,12 @@ class _Tuner:
 
 
 def tune(base: RunSpec, budget: int, workers: int = 1, seed: int = 0, start: Mapping[str, Any] | None = None,
-         progress: Progress | None = None) -> TuneResult:
+         progress: Progress | None = None, objective: Objective | None = None) -> TuneResult:
     """Minimise the ISE of ``base`` (its controller) over the tunable Config fields.
 
     ``start``: config overrides for the start point (and fixed values of non-tuned fields);
-    ``budget``: simulations to run (>= 1); ``workers``: processes.
+    ``budget``: simulations to run (>= 1); ``workers``: processes; ``objective``: the cost of
+    a run (default :func:`evaluate`, the ISE; another is for testing the search itself).
     """
     if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
         raise TuningRunError(f"budget must be a positive integer, got {budget!r}")
@@ -234,7 +238,7 @@ def tune(base: RunSpec, budget: int, workers: int = 1, seed: int = 0, start: Map
     rng = np.random.default_rng(seed)
     pool = _pool(min(workers, budget))
     try:
-        tuner = _Tuner(base, axes, start_cfg, budget, pool, progress)
+        tuner = _Tuner(base, axes, start_cfg, budget, pool, progress, objective or evaluate)
         start_ise = tuner.batch([u0])[0]
         if not math.isfinite(start_ise):
             raise TuningRunError(f"the start config of {base.controller!r} does not give a finite ISE")
