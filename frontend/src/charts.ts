@@ -31,7 +31,7 @@ const DEG = 180 / Math.PI;
 export const CHARTS: ChartSpec[] = [
   {
     id: "force",
-    title: "Spring force: reference F_sr vs measured F_s",
+    title: "Spring force F_s and its reference F_sr",
     unit: "N",
     series: [
       { col: "F_sr", label: "F_sr (reference)", color: "#1f2937", dash: [6, 4], width: 1.5 },
@@ -111,8 +111,12 @@ export class LiveCharts {
     card.id = `chart-${spec.id}`;
     card.dataset.points = "0";
     const cap = document.createElement("figcaption");
-    cap.textContent = `${spec.title} [${spec.unit}]`;
+    const title = document.createElement("span");
+    title.className = "chart-title";
+    title.textContent = `${spec.title} [${spec.unit}]`;
+    cap.appendChild(title);
     card.appendChild(cap);
+    const last = spec === CHARTS[CHARTS.length - 1];
     const holder = document.createElement("div");
     holder.className = "chart-plot";
     holder.setAttribute("role", "img");
@@ -123,10 +127,10 @@ export class LiveCharts {
     const isMotor = spec.id === "motor";
     const opts: uPlot.Options = {
       width: Math.max(200, holder.clientWidth || 600),
-      height: 150,
+      height: last ? 150 : 130,
       pxAlign: false,
       cursor: { sync: { key: "exo-live" }, drag: { x: false, y: false } },
-      legend: { live: true },
+      legend: { live: true, mount: (_u, el) => cap.appendChild(el) },
       scales: {
         x: { time: false },
         y: isMotor
@@ -147,7 +151,9 @@ export class LiveCharts {
             },
       },
       axes: [
-        { label: "t [s]", labelSize: 14, size: 32, grid: { stroke: "#e5e7eb" }, ticks: { stroke: "#d1d5db" } },
+        last
+          ? { label: "simulation time t [s]", labelSize: 16, size: 40, grid: { stroke: "#e5e7eb" }, ticks: { stroke: "#d1d5db" } }
+          : { size: 24, grid: { stroke: "#e5e7eb" }, ticks: { stroke: "#d1d5db" } },
         { size: 56, grid: { stroke: "#e5e7eb" }, ticks: { stroke: "#d1d5db" } },
       ],
       series: [
@@ -172,6 +178,8 @@ export class LiveCharts {
                 ctx.setLineDash([8 * devicePixelRatio, 5 * devicePixelRatio]);
                 ctx.font = `${11 * devicePixelRatio}px system-ui, sans-serif`;
                 ctx.fillStyle = "#b91c1c";
+                ctx.textAlign = "left";
+                ctx.textBaseline = "alphabetic";
                 for (const [v, name] of [
                   [limits.max, "F_m,max"],
                   [limits.min, "F_m,min"],
@@ -198,7 +206,7 @@ export class LiveCharts {
     for (const { plot, el } of this.plots) {
       const holder = el.querySelector(".chart-plot") as HTMLElement;
       const w = Math.max(200, Math.floor(holder.clientWidth));
-      const h = window.innerWidth < 700 ? 140 : 150;
+      const h = plot.height;
       if (plot.width !== w || plot.height !== h) plot.setSize({ width: w, height: h });
     }
     this.markDirty();
@@ -264,6 +272,8 @@ export class LiveCharts {
       plot.batch(() => {
         plot.setData(data);
         plot.setScale("x", { min: x0, max: x1 });
+        // Not hovering: the legend shows the newest values.
+        if (m > 0 && (plot.cursor.left ?? -1) < 0) plot.setLegend({ idx: m - 1 });
       });
       el.dataset.points = String(m);
     }

@@ -125,9 +125,24 @@ class Dashboard {
     if (typeof lo === "number" && typeof hi === "number" && lo < hi) this.charts.limits = { min: lo, max: hi };
     else this.charts.limits = { ...DEFAULT_F_M_LIMITS };
     const url = viewerUrl(location, info);
-    frame.src = url;
     open.href = url;
     frame.dataset.url = url;
+    const fallback = $("viewer-fallback");
+    // Load the iframe once viser answers (a refused port would show the browser's error page).
+    const probe = async (): Promise<void> => {
+      try {
+        await fetch(url, { mode: "no-cors", cache: "no-store" });
+        fallback.hidden = true;
+        frame.hidden = false;
+        if (frame.src !== url) frame.src = url;
+      } catch {
+        frame.hidden = true;
+        fallback.hidden = false;
+        fallback.textContent = `3D view (viser) not reachable at ${url} — retrying`;
+        window.setTimeout(() => void probe(), 5000);
+      }
+    };
+    await probe();
   }
 
   private async refreshSessions(): Promise<void> {
@@ -284,7 +299,8 @@ class Dashboard {
   private showAccess(): void {
     const el = $("access");
     const has = getToken() !== null;
-    el.textContent = has ? "🔑 token set" : "🔓 control";
+    el.textContent = has ? "token set" : "no token";
+    el.dataset.token = has ? "set" : "none";
     el.title = has
       ? "A control token is kept for this tab. Click to forget it."
       : "Changes are sent without a token; if the server wants one you will be asked. Click to enter one.";
