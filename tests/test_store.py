@@ -415,6 +415,40 @@ def test_commit_failure_keeps_the_data_and_retries(store: RunStore) -> None:
     assert m["rms_error"] == pytest.approx(compute_metrics(store.samples(r))["rms_error"])
 
 
+def test_failing_disk_bounds_the_backlog(tmp_path: Path) -> None:
+    store = RunStore(tmp_path, flush_interval=0.02, max_backlog_rows=250)
+    real = store._conn
+    broken = {"on": True}
+
+    class Broken:
+        def __getattr__(self, name: str) -> Any:
+            return getattr(real, name)
+
+        def execute(self, sql: str, *args: Any) -> Any:
+            if broken["on"] and sql.startswith("INSERT INTO chunks"):
+                raise sqlite3.OperationalError("database or disk is full (injected)")
+            return real.execute(sql, *args)  # type: ignore[union-attr]
+
+    a = store.start_run("a", {})
+    store.flush()
+    store._conn = Broken()  # type: ignore[assignment]
+    for k in range(0, 400, 50):
+        store.append(a, rows(k, 50))  # never raises: the simulation must carry on
+    assert store.stats()["dropped_rows"] == 150
+    store.append(a, rows(400, 10))  # a truncated run stays truncated (no gap in its record)
+    broken["on"] = False
+    store._conn = real
+    store.finish(a)
+    store.flush()  # the backlog drains once the disk works again
+    b = store.start_run("b", {})  # the next run records normally
+    store.append(b, rows(0, 20))
+    store.flush()
+    assert np.array_equal(store.samples(a), np.concatenate([rows(k, 50) for k in range(0, 250, 50)]))
+    assert store.get_run(a)["metrics"]["dropped_rows"] == 160
+    assert store.samples(b).shape == (20, NCOL)
+    store.close()
+
+
 def test_many_sessions_sustained(tmp_path: Path) -> None:
     """Throughput sanity (the numbers are in benchmarks/bench_store.py): 40 runs x 2000 rows."""
     s = RunStore(tmp_path)

@@ -77,6 +77,9 @@ MAX_CHUNK_ROWS = 4096
 NCOL = len(COLUMNS)
 MAX_SESSION_LEN = 200
 MAX_SETTINGS_BYTES = 64 * 1024
+#: Samples queued but not yet committed at most (~100 MiB, about 3 min of 30 sessions when the
+#: disk fails); beyond that a run's further samples are dropped (its record stays contiguous).
+DEFAULT_MAX_BACKLOG_ROWS = 1_000_000
 
 RunStatus = Literal["running", "finished", "stopped", "interrupted"]
 #: running: open in the recording process; finished: ended by the engine (reset, delete);
@@ -281,6 +284,7 @@ class _OpenRun:
 
     last_t: float = -math.inf
     last_settings_t: float = -math.inf
+    dropped: int = 0  # rows refused because the backlog was full; the run ends where it stopped
 
 
 class RunStore:
@@ -290,6 +294,8 @@ class RunStore:
     ``flush_interval`` [s]: the longest time between a call and its commit (0.01-1).
     ``synchronous``: ``"NORMAL"`` or ``"FULL"`` (see the module docstring).
     ``readonly``: open only for reading (no lock, no writer, no recovery; the file must exist).
+    ``max_backlog_rows``: samples queued but not committed at most (while the disk fails);
+    beyond it a run drops its further samples, counted as ``dropped_rows`` in its metrics.
     """
 
     def __init__(
@@ -299,6 +305,7 @@ class RunStore:
         flush_interval: float = DEFAULT_FLUSH_INTERVAL,
         synchronous: Literal["NORMAL", "FULL"] = "FULL",
         readonly: bool = False,
+        max_backlog_rows: int = DEFAULT_MAX_BACKLOG_ROWS,
     ) -> None:
         fi = _finite_number(flush_interval, "flush_interval")
         if not 0.01 <= fi <= 1.0:
@@ -308,12 +315,17 @@ class RunStore:
         self.path = default_db_path(path_or_dir)
         self.flush_interval = fi
         self.readonly = readonly
+        if isinstance(max_backlog_rows, bool) or not isinstance(max_backlog_rows, int) or max_backlog_rows < 1:
+            raise ValueError(f"max_backlog_rows must be a positive integer, got {max_backlog_rows!r}")
+        self.max_backlog_rows = max_backlog_rows
+        self._backlog = 0  # rows queued, not committed
         self._lock = threading.Lock()
         self._open: dict[int, _OpenRun] = {}
         self._closed = False
         self._queue: queue.SimpleQueue[tuple[Any, ...] | _Barrier] = queue.SimpleQueue()
         self._error: BaseException | None = None
-        self._stats = {"commits": 0, "rows": 0, "chunks": 0, "commit_seconds": 0.0, "max_commit_seconds": 0.0}
+        self._stats = {"commits": 0, "rows": 0, "chunks": 0, "commit_seconds": 0.0, "max_commit_seconds": 0.0,
+                       "dropped_rows": 0}
         self._lock_fd: int | None = None
         self._conn: sqlite3.Connection | None = None
         self._thread: threading.Thread | None = None
@@ -467,7 +479,16 @@ class RunStore:
             if t[0] <= st.last_t or (a.shape[0] > 1 and not np.all(np.diff(t) > 0)):
                 raise ValueError(f"run {run_id}: t must increase strictly (last stored t = {st.last_t}, "
                                  f"got {t[0]}..{t[-1]}); nothing stored")
+            n = a.shape[0]
+            if st.dropped or self._backlog + n > self.max_backlog_rows:
+                if not st.dropped:
+                    log.error("%s: run %d stops recording at t = %s s: %d samples wait for the disk (%s)",
+                              self.path, run_id, st.last_t, self._backlog, self._error)
+                st.dropped += n
+                self._stats["dropped_rows"] += n
+                return
             st.last_t = float(t[-1])
+            self._backlog += n
             self._queue.put(("rows", run_id, a))
 
     def record_settings(self, run_id: int, t: float, settings: Mapping[str, Any]) -> None:
@@ -499,8 +520,11 @@ class RunStore:
             raise ValueError(f"status must be 'finished' or 'stopped', got {status!r}")
         with self._lock:
             self._check_writable()
-            if self._open.pop(run_id, None) is None:
+            st = self._open.pop(run_id, None)
+            if st is None:
                 raise ValueError(f"run {run_id} is not open for recording")
+            if st.dropped:
+                extra["dropped_rows"] = st.dropped
             self._queue.put(("finish", run_id, t1, status, extra))
 
     def is_open(self, run_id: int) -> bool:
@@ -540,8 +564,9 @@ class RunStore:
                 return
             self._closed = True
             now = time.time()
-            for run_id in list(self._open):
-                self._queue.put(("finish", run_id, now, "stopped", {}))
+            for run_id, st in self._open.items():
+                extra = {"dropped_rows": st.dropped} if st.dropped else {}
+                self._queue.put(("finish", run_id, now, "stopped", extra))
             self._open.clear()
             b = _Barrier(stop=True)
             self._queue.put(b)
@@ -671,6 +696,8 @@ class RunStore:
             self._error = exc
             return exc
         self._error = None
+        with self._lock:
+            self._backlog -= n_rows
         for op in ops:
             if op[0] == "finish":
                 changed.pop(op[1], None)
