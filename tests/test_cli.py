@@ -317,3 +317,21 @@ def test_reproduce_writes_every_output(tmp_path: Path, capsys: pytest.CaptureFix
     for claim in ("Claim 1", "Claim 2", "Claim 3", "Claim 4"):
         assert claim in report
     assert "saturated fraction = fraction of samples" in report
+
+
+def test_tune_refuses_to_overwrite_an_unparsable_out_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "t.toml"
+    out.write_text("[pid\nnot toml")
+    rc, _, err = cli(["tune", "--controller", "pid", "--trajectory", "I", "--duration", "0.1", "--budget", "2",
+                      "--workers", "1", "--quiet", "--out", str(out)], capsys)
+    assert rc != 0 and len(err.strip().splitlines()) == 1 and "--out" in err
+    assert out.read_text() == "[pid\nnot toml"
+
+
+def test_reproduce_creates_nothing_when_refusing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    target = tmp_path / "new" / "dir"
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[pid]\nkp = -1.0\n")
+    rc, _, err = cli(["reproduce", "--out", str(target), "--tuning", str(bad)], capsys)
+    assert rc != 0 and "--tuning" in err and "kp" in err
+    assert not (tmp_path / "new").exists()

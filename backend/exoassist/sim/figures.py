@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -88,6 +89,8 @@ def _compare(path: Path, runs: Mapping[tuple[str, str], FloatArray], trajectorie
                 ax.axhline(v, color="black", lw=1.0, ls=":")
                 ax.annotate(f"{name} = {v:g} N", (t[-1], v), xytext=(-4, -12 if v > 0 else 4),
                             textcoords="offset points", ha="right", fontsize=8)
+        if what == "error":
+            _zoom_past_startup(ax, [runs[(c, traj)] for c in controllers])
         ax.set_title(f"({letter}) {_title(traj)}")
         ax.set_xlabel("time t [s]")
         ax.set_ylabel({"force": "spring force [N]", "error": "force error [N]", "effort": "motor force F_m [N]"}[what])
@@ -98,6 +101,27 @@ def _compare(path: Path, runs: Mapping[tuple[str, str], FloatArray], trajectorie
                   "error": f"Fig. 7: force tracking error, {names}",
                   "effort": f"Fig. 8: control effort, {names}, with the force limits"}[what])
     return _save(fig, path)
+
+
+#: Errors of the first STARTUP seconds (spring unloaded at t = 0) may be drawn off scale, with a note.
+STARTUP = 0.5
+
+
+def _zoom_past_startup(ax: Any, rows_list: Sequence[FloatArray]) -> None:
+    """Scale the error axis to t >= STARTUP when the start-up transient would flatten the rest; say so."""
+    t = rows_list[0][:, INDEX["t"]]
+    late = t >= STARTUP
+    if t[-1] < 4 * STARTUP or not np.any(late):
+        return
+    e_all = np.concatenate([r[:, INDEX["error"]] for r in rows_list])
+    e_late = np.concatenate([r[late, INDEX["error"]] for r in rows_list])
+    lim = 1.2 * float(np.max(np.abs(e_late)))
+    if lim <= 0 or float(np.max(np.abs(e_all))) <= 1.5 * lim:
+        return
+    ax.set_ylim(-lim, lim)
+    ax.text(0.01, 0.03, f"start-up (t < {STARTUP:g} s) off scale: e from {e_all.min():.3g} to {e_all.max():.3g} N",
+            transform=ax.transAxes, fontsize=8, va="bottom", ha="left",
+            bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.7"})
 
 
 def fig_force(path: Path, runs: Mapping[tuple[str, str], FloatArray], trajectories: Sequence[str],

@@ -81,7 +81,9 @@ def claim_effort(results: Mapping[Key, Result]) -> list[str]:
             continue
         ok = n.metrics.rms_F_m < p.metrics.rms_F_m
         oks.append(ok)
-        out.append(f"- Traj.{traj}: rms F_m NMPC {_g(n.metrics.rms_F_m)} N vs PID {_g(p.metrics.rms_F_m)} N; "
+        rel = (n.metrics.rms_F_m - p.metrics.rms_F_m) / p.metrics.rms_F_m if p.metrics.rms_F_m > 0 else math.nan
+        out.append(f"- Traj.{traj}: rms F_m NMPC {_g(n.metrics.rms_F_m)} N vs PID {_g(p.metrics.rms_F_m)} N "
+                   f"(NMPC {100 * rel:+.2f} %); "
                    f"max |F_m| {_g(n.metrics.max_abs_F_m)} N vs {_g(p.metrics.max_abs_F_m)} N → "
                    f"{'NMPC less' if ok else 'NMPC not less'}")
     verdict = None if None in oks else all(oks)
@@ -127,15 +129,27 @@ def claim_tau_h(results: Mapping[Key, Result]) -> list[str]:
     return [*out, "", f"Every ratio within 1 ± {TOLERANCE_TAU:g} → {_verdict(verdict)}.", ""]
 
 
+#: Start of the "after start-up" window of the table's extra column [s].
+SETTLED_AFTER = 1.0
+
+
+def settled_rms_error(r: Result) -> float:
+    """rms of F_sr - F_s [N] over t >= SETTLED_AFTER (nan if the run is shorter)."""
+    keep = r.rows[:, INDEX["t"]] >= SETTLED_AFTER
+    return rms(r.rows[keep, INDEX["error"]]) if np.any(keep) else math.nan
+
+
 def metrics_table(results: Mapping[Key, Result]) -> list[str]:
     out = ["## All runs", "",
-           "| controller | trajectory | α | ISE [N² s] | rms e [N] | max abs e [N] | rms F_m [N] | max abs F_m [N] "
-           "| saturated | rms τ_h [N m] | wall [s] |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+           f"The metrics.csv columns plus rms F_m and the rms error after the start-up (t ≥ {SETTLED_AFTER:g} s; the "
+           "spring starts unloaded, so the first samples carry the largest errors).", "",
+           "| controller | trajectory | α | ISE [N² s] | rms e [N] | rms e, t ≥ 1 s [N] | max abs e [N] | rms F_m [N] "
+           "| max abs F_m [N] | saturated | rms τ_h [N m] | wall [s] |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for k, r in results.items():
         m = r.metrics
         out.append(f"| {k.controller} | {k.trajectory} | {k.alpha:g} | {_g(m.ise)} | {_g(m.rms_error)} | "
-                   f"{_g(m.max_abs_error)} | {_g(m.rms_F_m)} | {_g(m.max_abs_F_m)} | "
+                   f"{_g(settled_rms_error(r))} | {_g(m.max_abs_error)} | {_g(m.rms_F_m)} | {_g(m.max_abs_F_m)} | "
                    f"{100 * m.saturated_fraction:.2f} % | {_g(m.rms_tau_h)} | {r.seconds:.2f} |")
     return [*out, ""]
 
