@@ -1,0 +1,289 @@
+"""Where simulations are stepped: worker processes (or one thread), never the event loop.
+
+This module holds the one choice of how solver work leaves the event loop.  A
+:class:`WorkerCore` owns the :class:`~exoassist.sim.Simulation` objects of the sessions
+assigned to it and executes lists of :class:`Cmd` in order.  It runs either
+
+* in a worker **process** (:class:`ProcessWorker`, the default: one per core, so stepping
+  many NMPC sessions is not serialized by the GIL), talking over a pipe, or
+* in a **thread** of the server process (:class:`ThreadWorker`, ``workers = 0``: cheap to
+  start, for tests and tiny deployments).
+
+Both expose ``await call(cmds) -> results``; each worker has at most one call in flight, so
+commands for a session are applied in the order they were sent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import multiprocessing as mp
+import os
+import signal
+import time
+import traceback
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from typing import Literal, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..sim import Simulation, SimulationError
+from ..sim.columns import COLUMNS
+from .spec import SimSpec, SpecError, build_simulation, swap_controller
+
+FloatArray = NDArray[np.float64]
+CmdKind = Literal["build", "controller", "alpha", "reset", "step", "remove", "ping"]
+
+
+class WorkerDied(RuntimeError):
+    """The worker process ended (crashed or was killed); its sessions are lost."""
+
+
+@dataclass(frozen=True)
+class Cmd:
+    """One instruction for a session's simulation.
+
+    build: new Simulation from ``spec`` (a new run; the old one stays if this fails);
+    controller: new controller for ``spec`` and its alpha, the run goes on; alpha: set alpha;
+    reset: back to t = 0 (built from ``spec`` if the worker lost it); step: ``n`` periods;
+    remove: forget the session; ping: nothing (start-up check).
+    """
+
+    kind: CmdKind
+    sid: str = ""
+    spec: SimSpec | None = None
+    n: int = 0
+    alpha: float = 0.0
+
+
+@dataclass
+class Result:
+    """What a Cmd did.  ok False + field: a refused setting (nothing changed); fatal: the
+    session's simulation failed and is stopped.  rows: the samples a step made, in order."""
+
+    ok: bool = True
+    rows: FloatArray | None = None
+    k: int = 0
+    events: dict[str, float] = field(default_factory=dict)
+    error: str | None = None
+    field: str | None = None
+    fatal: bool = False
+    compute_s: float = 0.0
+
+
+def _events(sim: Simulation) -> dict[str, float]:
+    try:
+        raw = sim.controller.stats()
+    except Exception:  # a controller's counters must never stop the stepping
+        return {}
+    out: dict[str, float] = {}
+    for key, v in list(raw.items())[:64]:
+        if isinstance(v, (bool, int, float)) and math.isfinite(float(v)) and abs(float(v)) <= 1e15:
+            out[str(key)[:64]] = float(v)
+    return out
+
+
+class WorkerCore:
+    """The simulations of one worker and the command interpreter (synchronous)."""
+
+    def __init__(self) -> None:
+        self.sims: dict[str, Simulation] = {}
+        self.broken: set[str] = set()
+
+    def handle(self, cmds: list[Cmd]) -> list[Result]:
+        return [self._one(c) for c in cmds]
+
+    def _one(self, c: Cmd) -> Result:
+        t0 = time.perf_counter()
+        try:
+            res = self._dispatch(c)
+        except SpecError as exc:
+            res = Result(ok=False, error=exc.message, field=exc.field)
+        except Exception as exc:  # a bug in a controller or the model: refuse, do not die
+            res = Result(ok=False, error=f"{type(exc).__name__}: {exc}", field=None)
+            traceback.print_exc()
+        res.compute_s = time.perf_counter() - t0
+        return res
+
+    def _dispatch(self, c: Cmd) -> Result:
+        if c.kind == "ping":
+            return Result(events={"pid": float(os.getpid())})
+        if c.kind == "remove":
+            self.sims.pop(c.sid, None)
+            self.broken.discard(c.sid)
+            return Result()
+        if c.kind == "build":
+            assert c.spec is not None
+            built = build_simulation(c.spec)
+            self.sims[c.sid] = built
+            self.broken.discard(c.sid)
+            return Result(k=0, events=_events(built))
+        sim = self.sims.get(c.sid)
+        if c.kind == "reset":
+            if sim is None:
+                assert c.spec is not None
+                sim = self.sims[c.sid] = build_simulation(c.spec)
+            else:
+                sim.reset()
+            self.broken.discard(c.sid)
+            return Result(k=0, events=_events(sim))
+        if sim is None:
+            return Result(ok=False, fatal=True, error="this worker has no simulation for the session; reset it")
+        if c.kind == "controller":
+            assert c.spec is not None
+            swap_controller(sim, c.spec)
+            sim.set_alpha(c.spec.alpha)
+            return Result(k=sim.k, events=_events(sim))
+        if c.kind == "alpha":
+            sim.set_alpha(c.alpha)
+            return Result(k=sim.k, events=_events(sim))
+        if c.kind == "step":
+            return self._step(c.sid, sim, c.n)
+        raise ValueError(f"unknown command {c.kind!r}")
+
+    def _step(self, sid: str, sim: Simulation, n: int) -> Result:
+        if sid in self.broken:
+            return Result(ok=False, fatal=True, error="the simulation stopped after an error; reset it")
+        out = np.empty((n, len(COLUMNS)))
+        i = 0
+        error: str | None = None
+        try:
+            for i in range(n):
+                out[i] = sim.make_step()
+            i = n
+        except SimulationError as exc:
+            error = f"simulation diverged: {exc}"
+        except Exception as exc:
+            error = f"controller or plant failed: {type(exc).__name__}: {exc}"
+        rows = out[:i]
+        if error is None and not np.all(np.isfinite(rows)):
+            error = "simulation produced a non-finite value"
+            rows = rows[: int(np.argmax(~np.isfinite(rows).all(axis=1)))]
+        if error is not None:
+            self.broken.add(sid)
+            return Result(ok=False, rows=rows, k=sim.k, events=_events(sim), error=error, fatal=True)
+        return Result(rows=rows, k=sim.k, events=_events(sim))
+
+
+class Worker(Protocol):
+    """A place where sessions are stepped."""
+
+    async def start(self) -> None: ...
+
+    async def call(self, cmds: list[Cmd]) -> list[Result]: ...
+
+    async def close(self) -> None: ...
+
+    @property
+    def pid(self) -> int: ...
+
+
+class ThreadWorker:
+    """A WorkerCore in one executor thread of this process (the GIL is shared)."""
+
+    def __init__(self) -> None:
+        self.core = WorkerCore()
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="exoassist-step")
+
+    async def start(self) -> None:
+        await self.call([Cmd("ping")])
+
+    async def call(self, cmds: list[Cmd]) -> list[Result]:
+        return await asyncio.get_running_loop().run_in_executor(self._pool, self.core.handle, cmds)
+
+    async def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+    @property
+    def pid(self) -> int:
+        return os.getpid()
+
+
+def _worker_main(conn: Connection) -> None:
+    """Body of a worker process: execute command lists until told to exit or the pipe closes."""
+    # The server process decides when we stop (it sends None or closes the pipe): a SIGINT or
+    # SIGTERM sent to the whole process group (Ctrl-C, `timeout`, a container stop) must not
+    # kill the worker before the server has flushed every run's record.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    from ..control import controller_names
+
+    controller_names()  # import every controller once, before the first session
+    core = WorkerCore()
+    while True:
+        try:
+            cmds = conn.recv()
+        except (EOFError, OSError):
+            break
+        if cmds is None:
+            break
+        try:
+            conn.send(core.handle(cmds))
+        except (BrokenPipeError, OSError):
+            break
+
+
+class ProcessWorker:
+    """A WorkerCore in its own process (spawned, so no state is inherited)."""
+
+    def __init__(self) -> None:
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe(duplex=True)
+        self._proc = ctx.Process(target=_worker_main, args=(child,), name="exoassist-worker", daemon=True)
+        self._child = child
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="exoassist-pipe")
+        self._dead = False
+
+    async def start(self) -> None:
+        self._proc.start()
+        self._child.close()
+        await self.call([Cmd("ping")])
+
+    def _roundtrip(self, cmds: list[Cmd]) -> list[Result]:
+        try:
+            self._conn.send(cmds)
+            results: list[Result] = self._conn.recv()
+            return results
+        except (EOFError, OSError) as exc:
+            self._dead = True
+            self._proc.join(timeout=1.0)
+            raise WorkerDied(f"worker process {self._proc.pid} ended (exit code {self._proc.exitcode}; "
+                             f"{exc or type(exc).__name__})") from None
+
+    async def call(self, cmds: list[Cmd]) -> list[Result]:
+        if self._dead or not self._proc.is_alive():
+            self._dead = True
+            raise WorkerDied(f"worker process {self._proc.pid} is not running (exit code {self._proc.exitcode})")
+        return await asyncio.get_running_loop().run_in_executor(self._pool, self._roundtrip, cmds)
+
+    async def close(self) -> None:
+        loop = asyncio.get_running_loop()
+
+        def stop() -> None:
+            if self._proc.is_alive():
+                try:
+                    self._conn.send(None)
+                except OSError:
+                    pass
+                self._proc.join(timeout=3.0)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(timeout=2.0)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join(timeout=2.0)
+            self._conn.close()
+
+        await loop.run_in_executor(self._pool, stop)
+        self._pool.shutdown(wait=False)
+
+    @property
+    def pid(self) -> int:
+        return self._proc.pid or 0
+
+
+def make_worker(kind: Literal["process", "thread"]) -> Worker:
+    return ProcessWorker() if kind == "process" else ThreadWorker()
