@@ -29,6 +29,7 @@ from exoassist.service.schema import SessionPatch
 from exoassist.service.viewer3d import (
     DEFAULT_SESSION,
     RETRY_DELAY,
+    Snapshot,
     Viewer3D,
     start_viewer,
     token_matches,
@@ -71,25 +72,18 @@ class FakeSessions:
         self.samples: dict[str, dict[str, float]] = {}
         self.patches: list[tuple[str, dict[str, Any]]] = []
         self.resets: list[str] = []
+        self.snapshots = 0
 
     @staticmethod
     def _state(sid: str) -> dict[str, Any]:
         return {"id": sid, "controller": "none", "trajectory": "I", "omega": 1.0, "alpha": 0.5, "speed": 1.0,
                 "paused": False, "t": 0.0, "run": 0, "status": "running", "error": None}
 
-    def session_ids(self) -> list[str]:
+    def snapshot(self, watched: Any) -> Snapshot:
         with self.lock:
-            return list(self.states)
-
-    def state(self, session_id: str) -> Mapping[str, Any]:
-        with self.lock:
-            return dict(self.states[session_id])
-
-    def latest_sample(self, session_id: str) -> Mapping[str, float] | None:
-        with self.lock:
-            if session_id not in self.states:
-                raise KeyError(session_id)
-            return self.samples.get(session_id)
+            self.snapshots += 1
+            return Snapshot(tuple(self.states), {sid: dict(self.states[sid]) for sid in watched if sid in self.states},
+                            {sid: dict(self.samples[sid]) for sid in watched if sid in self.samples and sid in self.states})
 
     def params(self, session_id: str) -> Parameters:
         if session_id not in self.states:
@@ -598,3 +592,64 @@ def test_viewer_stops_and_frees_its_port() -> None:
 def test_rate_bounds() -> None:
     with pytest.raises(ValueError, match="rate"):
         Viewer3D(FakeSessions(), port=0, rate=240.0)
+
+
+# ---------------------------------------------------------------------------- the real session manager
+
+
+def test_drives_the_real_session_manager() -> None:
+    """The service's SessionManager (thread worker, passive controller) behind the view: the
+    arm follows its samples, the alpha slider patches it, and a change made through the
+    manager (what the API and the page do) reaches the slider within 100 ms."""
+    import asyncio
+
+    from exoassist.service.config import ServiceConfig
+    from exoassist.service.schema import SessionCreate
+    from exoassist.service.sessions import SessionManager
+    from exoassist.service.viewer3d import ManagerSource
+
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, daemon=True)
+    thread.start()
+
+    def on_loop(coro: Any, timeout: float = 60.0) -> Any:
+        return asyncio.run_coroutine_threadsafe(coro, loop).result(timeout)
+
+    manager = SessionManager(ServiceConfig(workers=0, default_session=False))
+    viewer = None
+    client = None
+    try:
+        on_loop(manager.start())
+        on_loop(manager.create(SessionCreate(controller="none", trajectory="I", alpha=0.5), sid=DEFAULT_SESSION))
+        viewer = start_viewer(manager, port=0, host="127.0.0.1", token=None)
+        assert isinstance(viewer.source, ManagerSource)
+        client = WsClient(viewer.port)
+        alpha = client.gui_uuid("alpha")
+        # The arm moves with the session's samples (Traj.I starts at phi = 0 and swings negative).
+        client.wait_for(lambda m: m.get("type") == "SetOrientationMessage" and m["name"] == "/exo/arm"
+                               and 2 * math.atan2(m["wxyz"][1], m["wxyz"][0]) < -1e-3)
+        pose = viewer.shared.pose
+        assert pose is not None and -math.pi / 3 - 1e-9 <= pose.phi <= 0.0
+        assert pose.L_s == pytest.approx(float(eq.actuator_length(PARAMS, pose.phi)))
+        # GUI -> session.
+        set_gui(client, alpha, 0.25)
+        wait_until(lambda: on_loop(_get(manager, DEFAULT_SESSION)).alpha == 0.25)
+        # Session (changed elsewhere) -> GUI within 100 ms.
+        time.sleep(0.2)
+        t0 = time.monotonic()
+        on_loop(manager.patch(DEFAULT_SESSION, {"alpha": 0.75}))
+        when, value = gui_value_after(client, alpha, t0)
+        assert value == pytest.approx(0.75)
+        assert when - t0 < 0.1, when - t0
+    finally:
+        if client is not None:
+            client.close()
+        if viewer is not None:
+            viewer.stop()
+        on_loop(manager.close())
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(timeout=5)
+
+
+async def _get(manager: Any, sid: str) -> Any:
+    return manager.get(sid)

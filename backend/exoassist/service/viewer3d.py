@@ -41,7 +41,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from http.cookies import SimpleCookie
 from typing import Any, Protocol, runtime_checkable
@@ -73,22 +73,31 @@ ALPHA_RANGE = (0.0, 1.0, 0.01)
 OMEGA_RANGE = (0.1, 20.0, 0.1)
 
 
-class SessionSource(Protocol):
-    """What the 3D view needs from the sessions (all callable from any thread).
+@dataclass(frozen=True)
+class Snapshot:
+    """What the view reads once per tick.
 
-    ``state`` returns the flat state of ``GET /api/sessions/{id}`` (keys of
-    :class:`~.schema.SessionState`) and raises ``KeyError`` for an unknown id;
-    ``latest_sample`` the newest sample row as ``{column: value}`` (COLUMNS keys, plus ``run``
-    if known) or None before the first; ``patch`` applies a validated change and raises
-    ``ValueError`` (message naming the field) or ``KeyError``; ``params`` the true model
-    parameters the session simulates (for drawing).
+    ids: every session id; states: the flat state of ``GET /api/sessions/{id}`` (keys of
+    :class:`~.schema.SessionState`) of each *watched* session that exists; samples: the newest
+    sample row of each watched session as ``{column: value}`` (COLUMNS keys plus ``run``),
+    absent before its first sample.
     """
 
-    def session_ids(self) -> Sequence[str]: ...
+    ids: tuple[str, ...]
+    states: Mapping[str, Mapping[str, Any]]
+    samples: Mapping[str, Mapping[str, float]]
 
-    def state(self, session_id: str) -> Mapping[str, Any]: ...
 
-    def latest_sample(self, session_id: str) -> Mapping[str, float] | None: ...
+class SessionSource(Protocol):
+    """What the 3D view needs from the sessions (all called from the view's own threads).
+
+    ``snapshot(watched)`` is called once per tick; ``patch`` applies a change already checked
+    against :class:`~.schema.SessionPatch` and raises ``ValueError`` (message naming the
+    field) or ``KeyError`` (no such session) when refused, nothing changed; ``reset`` starts a
+    new run; ``params`` are the true model parameters the session simulates (for drawing).
+    """
+
+    def snapshot(self, watched: Collection[str]) -> Snapshot: ...
 
     def params(self, session_id: str) -> Parameters: ...
 
@@ -201,16 +210,15 @@ class Viewer3D:
 
     def __init__(self, source: SessionSource, port: int, host: str = "127.0.0.1", token: str | None = None,
                  rate: float = 30.0) -> None:
-        if not (isinstance(rate, (int, float)) and 0 < rate <= MAX_RATE):
+        if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0 < rate <= MAX_RATE:
             raise ValueError(f"rate must lie in (0, {MAX_RATE:g}] Hz, got {rate!r}")
         self.source = source
         self.token = token or None
         self.period = 1.0 / rate
         self._lock = threading.RLock()
         self._clients: dict[int, _ClientView] = {}
-        self._last_sample: dict[str, tuple[Any, ...]] = {}
-        self._states: dict[str, Mapping[str, Any] | None] = {}
-        self._samples: dict[str, Mapping[str, float] | None] = {}
+        self._drawn: dict[str, tuple[Any, ...]] = {}
+        self._snap = Snapshot((), {}, {})
         self._ids: tuple[str, ...] = ()
         self._stop = threading.Event()
         self.ticks = 0
@@ -219,7 +227,7 @@ class Viewer3D:
         self.host = host
         self.server.initial_camera.position = (1.1, 0.5, 0.1)
         self.server.initial_camera.look_at = (0.0, 0.0, -0.2)
-        self.shared = LinkageScene(self.server.scene, self._params_or_default(DEFAULT_SESSION))
+        self.shared = LinkageScene(self.server.scene, self._params(DEFAULT_SESSION))
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
         self._thread = threading.Thread(target=self._run, name="exoassist-viewer3d", daemon=True)
@@ -240,7 +248,7 @@ class Viewer3D:
         while not self._stop.is_set():
             try:
                 self.tick()
-            except Exception:  # the view must outlive any one bad tick
+            except Exception:  # the view must outlive any one bad tick (e.g. the server busy)
                 log.exception("3D view tick failed")
             next_t += self.period
             delay = next_t - time.monotonic()
@@ -251,7 +259,7 @@ class Viewer3D:
 
     # -- following the sessions ------------------------------------------------------------
 
-    def _params_or_default(self, session_id: str) -> Parameters:
+    def _params(self, session_id: str) -> Parameters:
         try:
             return self.source.params(session_id)
         except KeyError:
@@ -259,44 +267,43 @@ class Viewer3D:
 
             return load_parameters()
 
-    def _read(self, session_id: str) -> tuple[Mapping[str, Any] | None, Mapping[str, float] | None]:
-        try:
-            return dict(self.source.state(session_id)), self.source.latest_sample(session_id)
-        except KeyError:
-            return None, None
+    def _watched(self) -> set[str]:
+        with self._lock:
+            return {DEFAULT_SESSION} | {v.session_id for v in self._clients.values()}
 
     def tick(self, now: float | None = None) -> None:
-        """Follow every watched session once: state to the GUIs, the newest sample to the scenes."""
+        """Follow every watched session once: settings to the GUIs, the newest sample to the scenes."""
         now = time.monotonic() if now is None else now
-        ids = tuple(self.source.session_ids())
+        snap = self.source.snapshot(self._watched())
         with self._lock:
+            self._snap = snap
             views = list(self._clients.values())
-            if ids != self._ids:
-                self._ids = ids
+            if snap.ids != self._ids:
+                self._ids = snap.ids
                 for v in views:
                     self._set_options(v)
-            watched = {DEFAULT_SESSION} | {v.session_id for v in views}
-            for sid in watched:
-                state, sample = self._read(sid)
-                self._states[sid], self._samples[sid] = state, sample
-                if sample is not None:
-                    key = (sample.get("run"), sample["t"], sample["phi"], sample["y_m"])
-                    if self._last_sample.get(sid) != key:
-                        self._last_sample[sid] = key
-                        self._draw(sid, sample, views, now)
             for v in views:
-                if v.session_id not in ids and v.session_id != DEFAULT_SESSION:
+                if v.session_id not in snap.states and v.session_id != DEFAULT_SESSION:
                     self._notify(v, "session gone", f"session {v.session_id!r} no longer exists; back to default")
                     self._switch(v, DEFAULT_SESSION)
-                state = self._states.get(v.session_id)
+            for sid, sample in snap.samples.items():
+                key = (sample.get("run"), sample.get("t"), sample.get("phi"), sample.get("y_m"))
+                if self._drawn.get(sid) != key:
+                    self._drawn[sid] = key
+                    self._draw(sid, sample, views, now)
+            for v in views:
+                state = snap.states.get(v.session_id)
                 self._show_state(v, state)
                 if now - v.last_readout >= READOUT_PERIOD:
                     v.last_readout = now
-                    v.gui["readout"].content = _readout(state, self._samples.get(v.session_id))
+                    v.gui["readout"].content = _readout(state, snap.samples.get(v.session_id))
         self.ticks += 1
 
     def _draw(self, sid: str, s: Mapping[str, float], views: list[_ClientView], now: float) -> None:
-        args = (float(s["phi"]), float(s["y_m"]), float(s["F_s"]), float(s["tau_h"]))
+        try:
+            args = (float(s["phi"]), float(s["y_m"]), float(s["F_s"]), float(s["tau_h"]))
+        except (KeyError, TypeError, ValueError):
+            return
         if not all(math.isfinite(a) for a in args):
             return  # never drawn: the service stops a diverged session before streaming it
         if sid == DEFAULT_SESSION:
@@ -319,27 +326,28 @@ class Viewer3D:
         cookies = _cookies(headers)
         authorized = self.token is None or token_matches(cookies.get(TOKEN_COOKIE), self.token)
         wanted = cookies.get(SESSION_COOKIE, DEFAULT_SESSION)
-        ids = tuple(self.source.session_ids())
-        view = _ClientView(client, wanted if wanted in ids else DEFAULT_SESSION, authorized)
+        snap = self.source.snapshot({DEFAULT_SESSION, wanted})
+        view = _ClientView(client, DEFAULT_SESSION, authorized)
         with self._lock:
-            self._build_gui(view, ids)
+            self._ids = snap.ids if not self._ids else self._ids
+            self._build_gui(view)
             self._clients[client.client_id] = view
-            if view.session_id != DEFAULT_SESSION:
-                view.session_id = DEFAULT_SESSION
+            if wanted != DEFAULT_SESSION and wanted in snap.states:
                 self._switch(view, wanted)
-            state, _ = self._read(view.session_id)
-            self._show_state(view, state)
+            self._show_state(view, snap.states.get(view.session_id))
+            view.gui["readout"].content = _readout(snap.states.get(view.session_id),
+                                                   snap.samples.get(view.session_id))
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
             self._clients.pop(client.client_id, None)
 
-    def _build_gui(self, v: _ClientView, ids: Sequence[str]) -> None:
+    def _build_gui(self, v: _ClientView) -> None:
         gui, g = v.client.gui, v.gui
         locked = not v.authorized
         with gui.add_folder("Session"):
-            options = self._options(ids, v.session_id)
-            g["session"] = gui.add_dropdown("session", options, initial_value=v.session_id,
+            g["session"] = gui.add_dropdown("session", self._options(self._ids, v.session_id),
+                                            initial_value=v.session_id,
                                             hint="which session this view shows (watching is open to all)")
             if self.token is not None:
                 g["token"] = gui.add_text("Token", "", hint="the control token (EXOASSIST_TOKEN); cleared once checked")
@@ -401,14 +409,12 @@ class Viewer3D:
             val = state.get(key)
             if val is None or v.shown.get(key) == val:
                 continue
+            shown: Any = val
             if key == "controller" and val not in g[key].options:
                 g[key].options = (*g[key].options, val)
             if key in ("alpha", "omega"):
-                val = float(val)
                 lo, hi = (ALPHA_RANGE if key == "alpha" else OMEGA_RANGE)[:2]
-                shown = min(max(val, lo), hi)
-            else:
-                shown = val
+                shown = min(max(float(val), lo), hi)
             v.shown[key] = val
             g[key].value = shown
         paused = bool(state.get("paused"))
@@ -416,10 +422,14 @@ class Viewer3D:
             v.shown["paused"] = paused
             g["pause"].label = "Resume" if paused else "Pause"
 
-    def _revert(self, v: _ClientView, key: str) -> None:
-        """Put an input back to the session's value after a refused change."""
-        v.shown.pop(key, None)
-        self._show_state(v, self._read(v.session_id)[0])
+    def _refresh(self, v: _ClientView, forget: str | None = None) -> None:
+        """Re-read ``v``'s session and show it (``forget``: an input to rewrite even if unchanged,
+        after a refused change left the client's value out of step)."""
+        snap = self.source.snapshot({v.session_id})
+        with self._lock:
+            if forget is not None:
+                v.shown.pop(forget, None)
+            self._show_state(v, snap.states.get(v.session_id))
 
     def _switch(self, v: _ClientView, session_id: str) -> None:
         """Make ``v`` watch ``session_id`` (a client-scoped scene unless it is the default)."""
@@ -430,13 +440,13 @@ class Viewer3D:
             v.scene = None
         v.session_id = session_id
         if session_id != DEFAULT_SESSION:
-            v.scene = LinkageScene(v.client.scene, self._params_or_default(session_id))
-            self._last_sample.pop(session_id, None)  # draw it on the next tick
+            v.scene = LinkageScene(v.client.scene, self._params(session_id))
+            self._drawn.pop(session_id, None)  # draw it on the next tick
         v.shown.clear()
         self._set_options(v)
         if v.gui["session"].value != session_id:
             v.gui["session"].value = session_id
-        self._show_state(v, self._read(session_id)[0])
+        self._show_state(v, self._snap.states.get(session_id))
 
     # -- input -----------------------------------------------------------------------------
 
@@ -451,37 +461,43 @@ class Viewer3D:
             with self._lock:
                 if v.client.client_id not in self._clients:
                     return
-                try:
-                    self._handle(v, key, event.target)
-                except Exception:
-                    log.exception("3D view: input %s of client %s failed", key, v.client.client_id)
-                    self._notify(v, "error", f"{key}: internal error, nothing changed")
-                    self._revert(v, key)
+            try:
+                self._handle(v, key, event.target)
+            except Exception:
+                log.exception("3D view: input %s of client %s failed", key, v.client.client_id)
+                self._notify(v, "error", f"{key}: internal error, nothing changed")
+                self._refresh(v, forget=key)
 
         return callback
 
     def _handle(self, v: _ClientView, key: str, target: Any) -> None:
+        """One input from ``v``'s browser.  The session is called without holding the view's
+        lock (a controller swap may take a while; the scene keeps moving meanwhile)."""
         if key == "session":
             wanted = str(target.value)
-            if wanted in self._ids or wanted == DEFAULT_SESSION:
-                self._switch(v, wanted)
-            else:
-                target.value = v.session_id
+            snap = self.source.snapshot({wanted})
+            with self._lock:
+                if wanted in snap.states or wanted == DEFAULT_SESSION:
+                    self._snap = Snapshot(self._snap.ids, {**self._snap.states, **snap.states}, self._snap.samples)
+                    self._switch(v, wanted)
+                else:
+                    target.value = v.session_id
             return
         if key == "token":
-            self._check_token(v, str(target.value))
-            target.value = ""
+            with self._lock:
+                self._check_token(v, str(target.value))
+                target.value = ""
             return
         if not v.authorized:
             self._notify(v, "read-only", f"{key}: enter the control token first; nothing changed")
-            self._revert(v, key)
+            self._refresh(v, forget=key)
             return
         sid = v.session_id
         if key == "reset":
             self._call(v, key, lambda: self.source.reset(sid))
             return
         if key == "pause":
-            state = self._states.get(sid) or self._read(sid)[0] or {}
+            state = self.source.snapshot({sid}).states.get(sid, {})
             changes: dict[str, Any] = {"paused": not bool(state.get("paused"))}
         else:
             value = target.value
@@ -491,21 +507,18 @@ class Viewer3D:
         except ValidationError as exc:
             err = exc.errors()[0]
             self._notify(v, "refused", f"{key}: {err.get('msg', 'invalid value')}; nothing changed")
-            self._revert(v, key)
+            self._refresh(v, forget=key)
             return
-        if self._call(v, key, lambda: self.source.patch(sid, checked)):
-            v.shown.update(checked)
+        self._call(v, key, lambda: self.source.patch(sid, checked))
 
     def _call(self, v: _ClientView, key: str, fn: Callable[[], Any]) -> bool:
         try:
             fn()
         except (ValueError, KeyError) as exc:
             self._notify(v, "refused", f"{key}: {exc}; nothing changed")
-            self._revert(v, key)
+            self._refresh(v, forget=key)
             return False
-        state, _ = self._read(v.session_id)
-        self._states[v.session_id] = state
-        self._show_state(v, state)
+        self._refresh(v)
         return True
 
     def _check_token(self, v: _ClientView, given: str) -> None:
@@ -536,21 +549,135 @@ class Viewer3D:
             return self._clients[client_id].authorized
 
 
-def start_viewer(manager: Any, port: int, host: str, token: str | None, rate: float = 30.0) -> Viewer3D:
+# ----------------------------------------------------------------------------------------
+# The service's session manager as a SessionSource.
+
+
+class ManagerSource:
+    """:class:`SessionSource` over :class:`~.sessions.SessionManager` (public API only).
+
+    The manager lives on its event loop (``manager.loop``); every call is run there with
+    :func:`asyncio.run_coroutine_threadsafe` and awaited from the view's threads, one hop per
+    tick.  Reading a watched session goes through ``manager.get`` (so a session watched in
+    the 3D view is not idle); the session list is refreshed every ``ids_period`` seconds.
+    The manager's Conflict / LimitReached / timeouts are reported as ``ValueError``.
+    """
+
+    def __init__(self, manager: Any, params: Parameters | None = None, timeout: float = 10.0,
+                 ids_period: float = 0.5) -> None:
+        from ..model.params import load_parameters
+
+        self.manager = manager
+        self._params = params if params is not None else load_parameters()
+        self.timeout = timeout
+        self.ids_period = ids_period
+        self._ids: tuple[str, ...] = ()
+        self._ids_at = -math.inf
+
+    def _run(self, coro: Any) -> Any:
+        import asyncio
+
+        loop = self.manager.loop
+        if loop is None:
+            coro.close()
+            raise ValueError("the session manager is not running")
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if running is loop:
+            coro.close()
+            raise RuntimeError("ManagerSource must not be called on the manager's own event loop")
+        fut = asyncio.run_coroutine_threadsafe(coro, loop)
+        try:
+            return fut.result(self.timeout)
+        except TimeoutError:
+            fut.cancel()
+            raise ValueError(f"the server did not answer within {self.timeout:g} s") from None
+
+    def snapshot(self, watched: Collection[str]) -> Snapshot:
+        from ..sim.columns import COLUMNS
+
+        m = self.manager
+        now = time.monotonic()
+        refresh_ids = now - self._ids_at >= self.ids_period
+
+        async def snap() -> Snapshot:
+            ids = tuple(st.id for st in m.list()) if refresh_ids else self._ids
+            states: dict[str, Mapping[str, Any]] = {}
+            samples: dict[str, Mapping[str, float]] = {}
+            for sid in watched:
+                if sid not in m:
+                    continue
+                states[sid] = m.get(sid).model_dump()
+                buf = m.buffer(sid)
+                if buf.end > buf.start:
+                    row = buf.read(buf.end - 1, buf.end)[0]
+                    sample = {c: float(x) for c, x in zip(COLUMNS, row, strict=True)}
+                    sample["run"] = float(buf.run)
+                    samples[sid] = sample
+            return Snapshot(ids, states, samples)
+
+        out: Snapshot = self._run(snap())
+        if refresh_ids:
+            self._ids, self._ids_at = out.ids, now
+        # A watched session that exists but is newer than the cached list: list it at once.
+        missing = [sid for sid in out.states if sid not in out.ids]
+        if missing:
+            out = Snapshot((*out.ids, *missing), out.states, out.samples)
+            self._ids = out.ids
+        return out
+
+    def params(self, session_id: str) -> Parameters:
+        """Every session simulates the service's one parameter file."""
+        return self._params
+
+    def patch(self, session_id: str, changes: Mapping[str, Any]) -> Any:
+        try:
+            return self._run(self.manager.patch(session_id, dict(changes)))
+        except (ValueError, KeyError):
+            raise
+        except RuntimeError as exc:  # Conflict, LimitReached
+            raise ValueError(str(exc)) from None
+
+    def reset(self, session_id: str) -> Any:
+        try:
+            return self._run(self.manager.reset(session_id))
+        except (ValueError, KeyError):
+            raise
+        except RuntimeError as exc:
+            raise ValueError(str(exc)) from None
+
+
+_started: list[Viewer3D] = []
+_started_lock = threading.Lock()
+
+
+def start_viewer(manager: Any, port: int, host: str = "127.0.0.1", token: str | None = None,
+                 rate: float = 30.0) -> Viewer3D:
     """Serve the 3D view of ``manager``'s sessions on ``host:port`` (port 0 = any free port).
 
-    ``manager`` is the service's session manager, or anything with :class:`SessionSource`'s
-    methods; ``token`` None means anyone may change the sessions.  The returned handle's
-    ``stop()`` ends the ticker and the viser server; ``port`` is the bound port.
+    ``manager`` is the service's :class:`~.sessions.SessionManager` (wrapped in
+    :class:`ManagerSource`) or any :class:`SessionSource`; ``token`` None means anyone may
+    change the sessions.  Safe to call on the manager's event loop (nothing here waits for
+    it).  The returned handle's ``stop()`` ends the ticker and the viser server; ``port`` is
+    the bound port.  :func:`stop_viewer` stops every viewer started here.
     """
-    source = as_source(manager)
-    return Viewer3D(source, port=port, host=host, token=token, rate=rate)
+    source = manager if _is_source(manager) else ManagerSource(manager)
+    viewer = Viewer3D(source, port=port, host=host, token=token, rate=rate)
+    with _started_lock:
+        _started.append(viewer)
+    return viewer
 
 
-def as_source(manager: Any) -> SessionSource:
-    """``manager`` itself if it already offers :class:`SessionSource`'s methods."""
-    needed = ("session_ids", "state", "latest_sample", "params", "patch", "reset")
-    missing = [m for m in needed if not callable(getattr(manager, m, None))]
-    if missing:
-        raise TypeError(f"the 3D view needs a session source with {', '.join(missing)}")
-    return manager  # type: ignore[no-any-return]
+def stop_viewer() -> None:
+    """Stop every viewer :func:`start_viewer` started (idempotent)."""
+    with _started_lock:
+        viewers = list(_started)
+        _started.clear()
+    for v in viewers:
+        v.stop()
+
+
+def _is_source(obj: Any) -> bool:
+    return all(callable(getattr(obj, m, None)) for m in ("snapshot", "params", "patch", "reset"))
