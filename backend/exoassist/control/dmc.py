@@ -281,7 +281,7 @@ class DmcController(Controller):
         self.qp_data = build_qp_data(ctx.params_est, ctx.control_period, cfg)
         self.qp_solver = build_qp_solver(n_u, cfg.qp_solver)
         self._step = build_step_function(self.qp_data, self.qp_solver, n_u)
-        self._times = ctx.control_period * np.arange(1, int(cfg.n_p) + 1)
+        self._times = ctx.control_period * np.arange(1, int(cfg.n_p) + 1, dtype=float)
         self.reset()
 
     def reset(self) -> None:

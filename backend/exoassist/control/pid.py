@@ -19,6 +19,7 @@ would push it further beyond that limit; otherwise it integrates as usual.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 from .base import Controller, ControllerConfig, Observation, clip, param
@@ -33,7 +34,8 @@ class PidConfig(ControllerConfig):
     kd: float = param(0.05, 0.0, 1.0, unit="s", doc="derivative gain (N of F_m per N/s of error rate)")
     tau_d: float = param(0.01, 1e-4, 1.0, unit="s", doc="time constant of the derivative's first-order filter",
                          tune=False, log=True)
-    anti_windup: bool = False
+    anti_windup: bool = dataclasses.field(
+        default=False, metadata={"tune": False, "doc": "conditional integration (clamping); off = the paper's plain PID"})
 
 
 class PidController(Controller):
