@@ -36,7 +36,9 @@ class ServiceConfig:
     websockets and in-flight HTTP requests per client address; ws_msg_rate [1/s]: client
     messages per second per socket; send_timeout [s]: a client that cannot take one message
     for this long is disconnected; allowed_origins: extra websocket origins besides the
-    server's own; data_dir: where recorded runs go (None = not recorded).
+    server's own; data_dir: where recorded runs go (None = not recorded); default_session:
+    create ``default`` at start-up; warmup: build every controller once in each worker at
+    start-up (so creating a session later does not stall the worker's other sessions).
     """
 
     token: str | None = None
@@ -55,6 +57,7 @@ class ServiceConfig:
     allowed_origins: tuple[str, ...] = ()
     data_dir: Path | None = None
     default_session: bool = True
+    warmup: bool = True
 
     def __post_init__(self) -> None:
         if self.token is not None and (not self.token or len(self.token) > 1024 or not self.token.isprintable()):

@@ -32,10 +32,10 @@ from numpy.typing import NDArray
 
 from ..sim import Simulation, SimulationError
 from ..sim.columns import COLUMNS
-from .spec import SimSpec, SpecError, build_simulation, swap_controller
+from .spec import SimSpec, SpecError, build_simulation, swap_controller, warm_up
 
 FloatArray = NDArray[np.float64]
-CmdKind = Literal["build", "controller", "alpha", "reset", "step", "remove", "ping"]
+CmdKind = Literal["build", "controller", "alpha", "reset", "step", "remove", "ping", "warmup"]
 
 
 class WorkerDied(RuntimeError):
@@ -49,7 +49,8 @@ class Cmd:
     build: new Simulation from ``spec`` (a new run; the old one stays if this fails);
     controller: new controller for ``spec`` and its alpha, the run goes on; alpha: set alpha;
     reset: back to t = 0 (built from ``spec`` if the worker lost it); step: ``n`` periods;
-    remove: forget the session; ping: nothing (start-up check).
+    remove: forget the session; ping: nothing (start-up check); warmup: build every
+    controller once (``alpha`` holds the control period) so later builds are quick.
     """
 
     kind: CmdKind
@@ -111,6 +112,8 @@ class WorkerCore:
     def _dispatch(self, c: Cmd) -> Result:
         if c.kind == "ping":
             return Result(events={"pid": float(os.getpid())})
+        if c.kind == "warmup":
+            return Result(events={"seconds": warm_up(c.alpha)})
         if c.kind == "remove":
             self.sims.pop(c.sid, None)
             self.broken.discard(c.sid)

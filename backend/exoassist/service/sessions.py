@@ -51,7 +51,7 @@ from .buffer import RunBuffer
 from .config import ServiceConfig
 from .engine import Cmd, Result, Worker, WorkerDied, make_worker
 from .schema import SessionCreate, SessionPatch, SessionState
-from .spec import SimSpec, SpecError, check_controller
+from .spec import SimSpec, SpecError, check_controller, parameters
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -100,13 +100,15 @@ class Listener(Protocol):
 class Recorder(Protocol):
     """What the session engine needs of the run store (:class:`~exoassist.service.store.RunStore`)."""
 
-    def start_run(self, session_id: str, settings: Mapping[str, Any]) -> int: ...
+    def start_run(self, session_id: str, settings: Mapping[str, Any], started_at: float | None = None, *,
+                  control_period: float | None = None, F_m_limits: tuple[float, float] | None = None) -> int: ...
 
     def append(self, run_id: int, rows: FloatArray) -> None: ...
 
     def record_settings(self, run_id: int, t: float, settings: Mapping[str, Any]) -> None: ...
 
-    def finish(self, run_id: int, metrics: Mapping[str, Any] | None = None) -> None: ...
+    def finish(self, run_id: int, metrics: Mapping[str, Any] | None = None, *, ended_at: float | None = None,
+               status: Literal["finished", "stopped"] = "finished") -> None: ...
 
 
 @dataclass(frozen=True)
@@ -254,6 +256,8 @@ class SessionManager:
         kind: Literal["process", "thread"] = "process" if self.config.workers > 0 else "thread"
         self._workers = [make_worker(kind) for _ in range(n)]
         await asyncio.gather(*(w.start() for w in self._workers))
+        if self.config.warmup:
+            await asyncio.gather(*(w.call([Cmd("warmup", alpha=self.config.control_period)]) for w in self._workers))
         self._by_worker = [{} for _ in range(n)]
         self._wake = [asyncio.Event() for _ in range(n)]
         self.tick_stats = [{"calls": 0.0, "busy_s": 0.0, "max_call_s": 0.0} for _ in range(n)]
@@ -278,7 +282,7 @@ class SessionManager:
             with contextlib.suppress(asyncio.CancelledError, Exception):
                 await t
         for s in list(self._sessions.values()):
-            self._finish_record(s)
+            self._finish_record(s, "stopped")
             for p in s.pending:
                 if not p.future.done():
                     p.future.set_exception(Conflict("the server is shutting down"))
@@ -512,18 +516,22 @@ class SessionManager:
         if self.recorder is None:
             return
         try:
+            spec = s.settings.spec(self.config)
+            p = parameters(spec.params_path)
             s.record_id = self.recorder.start_run(
-                s.id, {**s.settings.as_dict(), "run": s.run, "control_period": self.config.control_period})
+                s.id, {**s.settings.as_dict(), "run": s.run, "control_period": self.config.control_period},
+                control_period=self.config.control_period, F_m_limits=(p.F_m_min, p.F_m_max))
         except Exception as exc:
             s.record_id = None
             log.error("session %s: cannot record run %d: %s", s.id, s.run, exc)
 
-    def _finish_record(self, s: Session) -> None:
+    def _finish_record(self, s: Session, status: Literal["finished", "stopped"] = "finished") -> None:
+        """End the record of the current run: finished (reset, new run, delete) or stopped (shutdown)."""
         if self.recorder is None or s.record_id is None:
             return
         rid, s.record_id = s.record_id, None
         try:
-            self.recorder.finish(rid, {f"events.{k}": v for k, v in s.events.items()})
+            self.recorder.finish(rid, {f"events.{k}": v for k, v in s.events.items()}, status=status)
         except Exception as exc:
             log.error("session %s: cannot finish record %d: %s", s.id, rid, exc)
 

@@ -20,7 +20,9 @@ from ..control import ControllerError, controller_class, controller_names, make_
 from ..control.base import ControlContext
 from ..model.params import DEFAULT_PARAMS_PATH, ParameterError, Parameters, load_parameters
 from ..model.trajectory import TrajectoryError, builtin_trajectory
+from ..model.numeric import check_trajectory
 from ..sim import Simulation, SimulationConfig
+from ..sim.simulation import CHECK_HORIZON
 
 log = logging.getLogger(__name__)
 
@@ -144,13 +146,41 @@ def _config(spec: SimSpec) -> SimulationConfig:
         raise SpecError("alpha", str(exc)) from None
 
 
+#: One full period [s] of each built-in trajectory (Traj.I: 2 pi / omega; Traj.II: the
+#: common period of its harmonics 3, 1/3, 1/2, 2, 1 rad/s is 12 pi; Traj.III: 2 pi / 3).
+def trajectory_period(name: str, omega: float) -> float:
+    return {"I": 2 * math.pi / omega, "II": 12 * math.pi, "III": 2 * math.pi / 3}[name]
+
+
+_CHECKED: set[tuple[Any, ...]] = set()
+
+
+def _check_motion(spec: SimSpec, config: SimulationConfig) -> None:
+    """The moment-arm check of the trajectory with the true and estimated parameters, over one
+    period (the motion repeats, so that covers the whole live run; at most CHECK_HORIZON),
+    done once per worker for each motion and mismatch."""
+    key = (spec.trajectory, spec.omega if spec.trajectory == "I" else None,
+           tuple(sorted(spec.mismatch.items())), spec.params_path)
+    if key in _CHECKED:
+        return
+    span = min(CHECK_HORIZON, trajectory_period(spec.trajectory, spec.omega) + 0.1)
+    try:
+        check_trajectory(config.trajectory, config.params, span)
+        check_trajectory(config.trajectory, config.params_est, span)
+    except TrajectoryError as exc:
+        raise SpecError("trajectory", f"{exc} (with these settings)") from None
+    _CHECKED.add(key)
+
+
 def build_simulation(spec: SimSpec) -> Simulation:
     """A set-up, reset :class:`Simulation` for ``spec``; SpecError if it cannot be simulated."""
     config = _config(spec)
+    _check_motion(spec, config)
     controller = _controller(spec)
     sim = Simulation(config, controller)
     try:
-        sim.setup()
+        # The motion was checked above over a whole period; setup's own check can be minimal.
+        sim.setup(check_duration=spec.control_period)
     except TrajectoryError as exc:
         raise SpecError("trajectory", f"{exc} (with these settings)") from None
     except (ControllerError, ParameterError, ValueError) as exc:
@@ -174,3 +204,19 @@ def swap_controller(sim: Simulation, spec: SimSpec) -> None:
     except (ControllerError, ParameterError, ValueError) as exc:
         raise SpecError("controller", f"set-up failed: {exc}") from None
     sim.controller = controller
+
+
+def warm_up(control_period: float = 0.005) -> float:
+    """Build every registered controller on each built-in trajectory once, so that solver
+    set-up and trajectory checks are cached before the first session; seconds taken."""
+    import time
+
+    t0 = time.perf_counter()
+    for name in controller_names():
+        for traj in ("I", "II", "III"):
+            try:
+                build_simulation(SimSpec(name, check_controller(name, {}), traj, 1.0, 0.5,
+                                         control_period=control_period))
+            except Exception as exc:  # a controller that cannot be built is reported when used
+                log.warning("warm-up of %s on Traj.%s failed: %s", name, traj, exc)
+    return time.perf_counter() - t0

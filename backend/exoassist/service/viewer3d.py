@@ -225,8 +225,10 @@ class Viewer3D:
         self.server = viser.ViserServer(host=host, port=port, label="exoassist", verbose=False)
         self.port = int(self.server.get_port())
         self.host = host
-        self.server.initial_camera.position = (1.1, 0.5, 0.1)
-        self.server.initial_camera.look_at = (0.0, 0.0, -0.2)
+        # From the arm's side (-x), a little ahead (+y) and above: the arm, then the actuator
+        # plane behind it (+x), then the frame upright.
+        self.server.initial_camera.position = (-0.75, 0.45, 0.05)
+        self.server.initial_camera.look_at = (0.0, 0.0, -0.22)
         self.shared = LinkageScene(self.server.scene, self._params(DEFAULT_SESSION))
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
@@ -663,6 +665,8 @@ def start_viewer(manager: Any, port: int, host: str = "127.0.0.1", token: str | 
     it).  The returned handle's ``stop()`` ends the ticker and the viser server; ``port`` is
     the bound port.  :func:`stop_viewer` stops every viewer started here.
     """
+    if not isinstance(host, str) or not host:
+        raise ValueError(f"host must be a host name or address, got {host!r}")
     source = manager if _is_source(manager) else ManagerSource(manager)
     viewer = Viewer3D(source, port=port, host=host, token=token, rate=rate)
     with _started_lock:
