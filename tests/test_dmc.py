@@ -157,6 +157,21 @@ def test_inactive_bounds_give_eq_21() -> None:
     assert F_m == pytest.approx(o.F_m_prev + du21[0], rel=1e-6, abs=1e-6)
 
 
+@pytest.mark.parametrize("solver", ["daqp", "osqp"])
+def test_qp_solvers_agree(solver: str) -> None:
+    """The same step, solved by another CasADi conic plugin, gives the same move (active bounds too)."""
+    params = dataclasses.replace(P, F_m_min=-200.0, F_m_max=200.0)
+    seen = recorded_observations({"lam": 1e-6}, "III", 0.5, params)
+    moves = {}
+    for name in ("qrqp", solver):
+        c = make_controller("dmc", {"lam": 1e-6, "qp_solver": name})
+        c.setup(ControlContext(params, T))
+        moves[name] = np.array([c.make_step(o) for o in seen[::5]])
+        assert c.stats()["qp_failures"] == 0.0
+    assert np.any(np.abs(moves["qrqp"]) == 200.0)  # some steps on the limit
+    assert moves[solver] == pytest.approx(moves["qrqp"], abs=1e-3 * 200.0)
+
+
 def cost(du: np.ndarray, H: np.ndarray, g: np.ndarray) -> float:
     return float(0.5 * du @ H @ du + g.ravel() @ du)
 

@@ -226,3 +226,20 @@ def test_csv_blank_lines_are_skipped(tmp_path: Path) -> None:
     assert phi == pytest.approx(0.01 * np.linspace(0.0, 7.0, 15), abs=1e-9)
     assert dphi == pytest.approx(np.full(15, 0.1), abs=1e-9)
     assert ddphi == pytest.approx(np.zeros(15), abs=1e-7)
+
+
+def test_csv_of_traj_I_drives_the_simulation_like_traj_I(tmp_path: Path) -> None:
+    """Traj.I sampled at 10 ms into a CSV, run through the closed loop: the same F_sr and tau_req."""
+    from exoassist.control import make_controller
+    from exoassist.sim import INDEX, Simulation, SimulationConfig
+
+    t = np.arange(0.0, 3.0 + 1e-9, 0.01)
+    phi = traj_I().evaluate(t)[0]
+    path = write_csv(tmp_path, "t,phi\n" + "".join(f"{float(a)!r},{float(b)!r}\n" for a, b in zip(t, phi, strict=True)))
+    rows = {}
+    for key, traj in (("csv", load_csv_trajectory(path)), ("analytic", traj_I())):
+        sim = Simulation(SimulationConfig(P, traj, alpha=0.5), make_controller("pid", {}))
+        rows[key] = sim.run(2.5)
+    for col, tol in (("phi", 1e-6), ("F_sr", 0.05), ("tau_req", 0.01), ("F_s", 0.05)):
+        diff = np.max(np.abs(rows["csv"][:, INDEX[col]] - rows["analytic"][:, INDEX[col]]))
+        assert diff < tol, (col, diff)

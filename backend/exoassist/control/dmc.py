@@ -51,8 +51,9 @@ from .base import ControlContext, Controller, ControllerConfig, ControllerError,
 
 FloatArray = NDArray[np.float64]
 
-#: QP solvers of CasADi's ``conic`` offered (all ship with the casadi wheel).
-QP_SOLVERS = ("qrqp", "qpoases", "osqp", "daqp")
+#: QP solvers of CasADi's ``conic`` offered (all ship with the casadi wheel and run silently):
+#: qrqp (CasADi's active-set), daqp (dual active-set), osqp (ADMM; tight tolerances).
+QP_SOLVERS = ("qrqp", "daqp", "osqp")
 
 
 @dataclass(frozen=True)
@@ -233,13 +234,9 @@ def build_qp_solver(n_u: int, plugin: str) -> ca.Function:
     opts: dict[str, Any] = {"error_on_fail": False}
     if plugin == "qrqp":
         opts.update(print_iter=False, print_header=False, print_info=False)
-    elif plugin == "qpoases":
-        opts.update(printLevel="none", sparse=False)
     elif plugin == "osqp":
         opts.update(warm_start_primal=True, warm_start_dual=True,
-                    osqp={"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7, "polish": True})
-    elif plugin == "daqp":
-        pass
+                    osqp={"verbose": False, "eps_abs": 1e-8, "eps_rel": 1e-8, "polish": False, "max_iter": 20000})
     return ca.conic("dmc_qp", plugin, {"h": H_sp, "a": A_sp}, opts)
 
 
