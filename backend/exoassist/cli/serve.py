@@ -110,7 +110,7 @@ async def _serve(args: argparse.Namespace, config: Any) -> int:
         from ..service import viewer3d  # type: ignore[attr-defined]
 
         try:
-            viewer3d.start_viewer(app.state.manager, args.viser_port, config.token)
+            viewer3d.start_viewer(app.state.manager, args.viser_port, args.host, config.token)
             viewer_started = True
         except OSError as exc:
             logging.getLogger("exoassist").error("3D view not started on port %d: %s", args.viser_port, exc)
@@ -126,7 +126,7 @@ async def _serve(args: argparse.Namespace, config: Any) -> int:
     finally:
         task.cancel()
         if viewer_started:
-            stop = getattr(__import__("exoassist.service.viewer3d", fromlist=["stop_viewer"]), "stop_viewer", None)
-            if callable(stop):
-                stop()
+            from ..service import viewer3d as v3d  # type: ignore[attr-defined]
+
+            v3d.stop_viewer()
     return 0 if server.started else 1
