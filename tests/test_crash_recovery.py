@@ -1,8 +1,13 @@
 """Recorded runs survive a crash: a real process records real simulations into a temporary
-EXOASSIST_DATA at real-time pace, is killed with SIGKILL, and the reopened store lists every
-run with contiguous samples up to at most ~1 s before the kill.  SIGTERM: everything flushed.
+EXOASSIST_DATA at real-time pace, is killed with SIGKILL, and after a restart every run is
+listed with contiguous samples up to at most ~1 s before the kill.  SIGTERM: everything flushed.
 
-The recording process is this file run as a script (``python test_crash_recovery.py drive``):
+Two recording processes: the real ``exoassist serve`` on a free loopback port (the issue's
+test: sessions created, changed and reset through the API, the server killed, restarted, its
+``GET /api/runs`` checked), and a small driver of the store alone that reports every hand-over
+so the loss can be measured exactly.
+
+The driver is this file run as a script (``python test_crash_recovery.py drive``):
 sessions of :class:`~exoassist.sim.simulation.Simulation` stepped in 25 ms ticks paced to the
 wall clock, each tick's rows appended to a :class:`~exoassist.service.store.RunStore`, a
 settings change and a reset (which finishes a run and starts the next) along the way.  After
@@ -12,8 +17,10 @@ had been handed to the store, and when, before the kill.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -214,6 +221,148 @@ def test_sigterm_flushes_everything(tmp_path: Path) -> None:
         _check_samples(samples, run)
         assert samples.shape[0] == n == listed[run]["n_samples"], "every sample handed over is stored"
         assert n >= 200
+
+
+# ---------------------------------------------------------------- the real server
+
+EXOASSIST = Path(sys.executable).with_name("exoassist")
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+class Server:
+    """``exoassist serve`` on a free loopback port, recording into ``data``, in its own process group."""
+
+    def __init__(self, data: Path, log: Path) -> None:
+        import httpx
+
+        self.port = _free_port()
+        env = {**os.environ, "EXOASSIST_DATA": str(data)}
+        env.pop("EXOASSIST_TOKEN", None)
+        self.log = log.open("ab")
+        self.proc = subprocess.Popen(
+            [str(EXOASSIST), "serve", "--host", "127.0.0.1", "--port", str(self.port), "--no-viser",
+             "--workers", "1", "--log-level", "warning"],
+            env=env, cwd=data.parent, stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.http = httpx.Client(base_url=f"http://127.0.0.1:{self.port}", timeout=10.0)
+        deadline = time.monotonic() + 90
+        while True:
+            if self.proc.poll() is not None:
+                raise AssertionError(f"exoassist serve exited {self.proc.returncode}: {log.read_text()[-2000:]}")
+            try:
+                if self.http.get("/api/health").status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                raise AssertionError("exoassist serve did not come up")
+            time.sleep(0.1)
+
+    def cleanup(self) -> None:
+        """Whatever is left of the server's process group (its stepping workers) after a kill."""
+        self.http.close()
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(timeout=10)
+        self.log.close()
+
+
+def _poll_sessions(server: Server, sessions: list[str], seconds: float) -> list[tuple[float, str, int, float]]:
+    """(unix time after the answer, session, its run number, its t [s]) every ~50 ms."""
+    seen = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        for sid in sessions:
+            st = server.http.get(f"/api/sessions/{sid}").json()
+            seen.append((time.time(), sid, int(st["run"]), float(st["t"])))
+        time.sleep(0.05)
+    return seen
+
+
+def test_kill_9_of_exoassist_serve_and_restart(tmp_path: Path) -> None:
+    """The issue's test, on the real server."""
+    from exoassist.service.store import RunStore, compute_metrics
+
+    data = tmp_path / "data"
+    server = Server(data, tmp_path / "serve.log")
+    try:
+        http = server.http
+        a = http.post("/api/sessions", json={"controller": "pid", "trajectory": "III", "alpha": 0.5})
+        b = http.post("/api/sessions", json={"controller": "none", "trajectory": "II", "alpha": 0.3})
+        assert a.status_code == b.status_code == 201, (a.text, b.text)
+        sessions = ["default", a.json()["id"], b.json()["id"]]
+        polls = _poll_sessions(server, sessions, 1.0)
+        assert http.patch(f"/api/sessions/{sessions[1]}", json={"alpha": 0.2}).status_code == 200
+        assert http.post(f"/api/sessions/{sessions[2]}/reset").status_code == 200  # ends a run, starts the next
+        polls += _poll_sessions(server, sessions, 0.5)
+        before = {r["id"]: r for r in http.get("/api/runs").json()}  # (a read commits what is queued)
+        polls += _poll_sessions(server, sessions, 2.5)  # then only the writer's own commits
+        t_kill = time.time()
+        os.kill(server.proc.pid, signal.SIGKILL)
+        server.proc.wait(timeout=10)
+        assert server.proc.returncode == -signal.SIGKILL
+    finally:
+        server.cleanup()
+
+    # restart the server on the same data: every run is listed
+    server = Server(data, tmp_path / "serve.log")
+    try:
+        after = {r["id"]: r for r in server.http.get("/api/runs", params={"limit": 1000}).json()}
+        old = {i: r for i, r in after.items() if r["started_at"] < t_kill}
+        assert set(before) <= set(old), "every run recorded before the kill is listed after the restart"
+        by_session_run = {(r["session"], r["settings"]["run"]): i for i, r in old.items()}
+        for sid in sessions:
+            assert any(s == sid for s, _ in by_session_run), f"session {sid} has no recorded run"
+        reset_run = by_session_run[(sessions[2], 1)]
+        assert old[reset_run]["status"] == "finished" and old[reset_run]["ended_at"] is not None
+        csv_text = server.http.get(f"/api/runs/{reset_run}/export.csv").text
+        # the restarted server records on; a SIGTERM then flushes every sample
+        polls2 = _poll_sessions(server, ["default"], 1.0)
+        server.proc.send_signal(signal.SIGTERM)
+        assert server.proc.wait(timeout=30) == 0, "clean shutdown on SIGTERM"
+    finally:
+        server.cleanup()
+
+    store = RunStore(data, readonly=True)
+    worst = 0.0
+    for run_id, info in old.items():
+        samples = store.samples(run_id)
+        T = info["settings"]["control_period"]
+        n = samples.shape[0]
+        assert np.all(np.isfinite(samples))
+        assert np.array_equal(samples[:, 0], np.arange(n) * T), f"run {run_id}: samples not contiguous"
+        assert store.get_run(run_id)["n_samples"] == n
+        if run_id != reset_run:
+            assert info["status"] == "interrupted" and info["ended_at"] is None
+        want = compute_metrics(samples, T)
+        for key in ("n_samples", "rms_error", "ise", "max_abs_F_m", "rms_tau_h"):
+            assert info["metrics"][key] == pytest.approx(want[key], rel=1e-9), (run_id, key)
+        # every sample the session had made >= 1 s before the kill is stored
+        key = (info["session"], info["settings"]["run"])
+        mine = [(w, t) for w, sid, run, t in polls if (sid, run) == key]
+        due = max((t for w, t in mine if w <= t_kill - MAX_LOSS), default=0.0)
+        assert n >= round(due / T), f"run {run_id}: {n} samples stored, {round(due / T)} made > 1 s before the kill"
+        if info["status"] == "interrupted" and mine:
+            made = next((w for w, t in mine if round(t / T) >= n), t_kill)  # when the session had made them
+            worst = max(worst, t_kill - made)
+    lines = csv_text.splitlines()
+    assert lines[0] == "t,phi,dphi,ddphi,y_m,dy_m,F_m,F_s,F_sr,error,tau_req,tau_e,tau_h"
+    assert np.array_equal(np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]]),
+                          store.samples(reset_run))
+    history = store.settings_history(by_session_run[(sessions[1], 1)])
+    assert [h["settings"] for h in history] == [{"alpha": 0.2}]
+    new = [r for r in store.list_runs() if r["started_at"] > t_kill]
+    assert [r["session"] for r in new] == ["default"]
+    assert new[0]["status"] in ("finished", "stopped") and new[0]["ended_at"] is not None
+    T = new[0]["settings"]["control_period"]
+    n_new = store.samples(new[0]["id"]).shape[0]
+    assert n_new >= round(polls2[-1][3] / T) > 0, "every sample made before the SIGTERM is stored"
+    print(f"\nexoassist serve, kill -9: at most ~{worst:.2f} s of samples lost before the kill")
 
 
 if __name__ == "__main__":
