@@ -289,18 +289,22 @@ def test_scene_poses_on_a_real_server() -> None:
             assert base == pytest.approx((off, 0.0, -PARAMS.d_1))
             assert world(scene, "sea", local=(0, 0, L_s)) == pytest.approx(att, abs=1e-9)
             # The rod ends at the attachment, the nut is at nut_zero + y_m, the spring spans nut -> seat.
-            rod_tip = world(scene, "sea", "rod", local=(0, 0, lay.rod_length / 2))
+            rod_tip = world(scene, "sea", "output", "rod", local=(0, 0, lay.rod_length / 2))
             assert rod_tip == pytest.approx(att, abs=1e-9)
-            nut = world(scene, "sea", "nut")
+            nut = world(scene, "sea", "carriage", "nut")
             assert np.linalg.norm(nut - base) == pytest.approx(abs(lay.nut_zero + y_m), abs=1e-9)
-            spring = scene.nodes["spring"]
-            assert np.asarray(spring.position)[2] == pytest.approx(lay.nut_zero + y_m)
-            assert spring.scale[2] == pytest.approx(pose.spring_length)
-            seat = world(scene, "sea", "seat")
+            spring_start = world(scene, "sea", "carriage", "spring")
+            assert spring_start == pytest.approx(nut, abs=1e-12)
+            spring_end = world(scene, "sea", "carriage", "spring", local=(0, 0, scene.nodes["spring"].scale[2]))
+            assert spring_end == pytest.approx(world(scene, "sea", "output", "seat"), abs=1e-9)
+            assert scene.nodes["spring"].scale[2] == pytest.approx(pose.spring_length)
+            seat = world(scene, "sea", "output", "seat")
             assert np.linalg.norm(seat - nut) == pytest.approx(abs(pose.spring_length), abs=1e-9)
             # F_s arrow: along the actuator axis, F_s * arrow_per_newton long, coloured by |F_s|.
             pts = np.asarray(scene.nodes["force"].points, dtype=float)[0]
             assert pts[1, 2] - pts[0, 2] == pytest.approx(F_s * lay.arrow_per_newton, rel=1e-5)
+            tail = world(scene, "sea", "output", local=pts[0])
+            assert np.linalg.norm((tail - att)[1:]) == pytest.approx(0.0, abs=1e-9)  # beside the attachment
             assert tuple(scene.nodes["force"].colors.tolist()) == colormap(abs(F_s) / lay.force_scale)
             assert scene.nodes["torque_label"].text == f"tau_h = {tau_h:.2f} N m"
     finally:
@@ -320,7 +324,7 @@ def test_updates_create_no_nodes(viewer_factory: Any) -> None:
         time.sleep(0.1)
         before = c.creates()
         server_nodes = len(v.server.scene._handle_from_node_name)
-        assert len(before) == len(set(before)) and "/exo/arm" in before and "/exo/sea/nut" in before
+        assert len(before) == len(set(before)) and "/exo/arm" in before and "/exo/sea/carriage/nut" in before
         for i in range(1, 101):
             sessions.set_sample(DEFAULT_SESSION, i * 0.005, -0.01 * i, -0.18 + 0.001 * i, 10.0 + i, 1.0 - 0.05 * i)
             time.sleep(0.002)

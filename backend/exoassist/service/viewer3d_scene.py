@@ -52,6 +52,8 @@ MAX_ARROW_SCALES = 3.0
 MAX_TORQUE_ARC = 1.75 * math.pi
 #: Points on the tau_h arc.
 ARC_POINTS = 25
+#: Offset of the F_s arrow from the actuator axis along x, in units of max(d_1, d_2).
+FORCE_SIDE = 0.15
 
 # Colormap anchors (|value| / scale -> RGB), a blue-green-yellow-red ramp.
 _CMAP = np.array(
@@ -228,9 +230,11 @@ class LinkageScene:
     """The scene nodes of one view, created once on a viser ``SceneApi`` (server- or
     client-scoped) under ``root``; :meth:`update` only moves them.
 
-    Per update: poses (arm and actuator orientation, nut, rod, spring, labels' anchors), the
-    spring's axial scale, the two arrows' points and, when a colour level is crossed, their
-    colours.  Labels' text changes at most every ``label_period`` seconds.
+    Per update: four poses (the arm's and the actuator's orientation, the carriage of nut and
+    spring at ``nut_zero + y_m``, the output end at ``L_s``), the spring's axial scale, the two
+    arrows' points and, only when a colour level is crossed, their colours.  The labels' text
+    changes at most every ``label_period`` seconds.  Unchanged values are not re-sent (viser
+    skips equal assignments).
     """
 
     def __init__(self, scene: Any, params: Parameters, root: str = "/exo", label_period: float = 0.1) -> None:
@@ -254,7 +258,7 @@ class LinkageScene:
                                        position=(0.5 * off, 0.0, 0.0)))
         upright_h = lay.d_1 + 0.3 * s
         add("upright", scene.add_box(f"{r}/upright", dimensions=(0.1 * s, 0.15 * s, upright_h), color=grey,
-                                     position=(2.0 * off, 0.0, 0.15 * s - upright_h / 2.0)))
+                                     opacity=0.6, position=(2.0 * off, 0.0, 0.15 * s - upright_h / 2.0)))
         add("base_pin", scene.add_cylinder(f"{r}/base_pin", radius=0.04 * s, height=off, color=dark,
                                            wxyz=(math.cos(math.pi / 4), 0.0, math.sin(math.pi / 4), 0.0),
                                            position=(1.5 * off, 0.0, -lay.d_1)))
@@ -292,20 +296,23 @@ class LinkageScene:
                                         color=(60, 90, 140), position=(0.0, 0.0, -lay.motor_length / 2.0)))
         add("screw", scene.add_cylinder(f"{r}/sea/screw", radius=0.015 * s, height=lay.nut_zero, color=dark,
                                         position=(0.0, 0.0, lay.nut_zero / 2.0)))
-        add("nut", scene.add_box(f"{r}/sea/nut", dimensions=(0.12 * s, 0.12 * s, 0.05 * s), color=(200, 120, 40),
-                                 position=(0.0, 0.0, lay.nut_zero)))
-        add("spring", scene.add_line_segments(f"{r}/sea/spring", _helix(radius=0.05 * s), colors=(40, 160, 60),
-                                              thickness=0.008 * s, position=(0.0, 0.0, lay.nut_zero),
+        # The carriage (nut + spring) slides with y_m; the output (rod, seat, F_s arrow) sits at L_s.
+        add("carriage", scene.add_frame(f"{r}/sea/carriage", show_axes=False, position=(0.0, 0.0, lay.nut_zero)))
+        add("nut", scene.add_box(f"{r}/sea/carriage/nut", dimensions=(0.12 * s, 0.12 * s, 0.05 * s),
+                                 color=(200, 120, 40)))
+        add("spring", scene.add_line_segments(f"{r}/sea/carriage/spring", _helix(radius=0.05 * s),
+                                              colors=(40, 160, 60), thickness=0.008 * s,
                                               scale=(1.0, 1.0, lay.spring_free_length)))
-        add("seat", scene.add_cylinder(f"{r}/sea/seat", radius=0.06 * s, height=0.01 * s, color=dark,
-                                       position=(0.0, 0.0, lay.L_0 - lay.rod_length)))
-        add("rod", scene.add_cylinder(f"{r}/sea/rod", radius=0.02 * s, height=lay.rod_length, color=steel,
-                                      position=(0.0, 0.0, lay.L_0 - lay.rod_length / 2.0)))
-        add("force", scene.add_arrows(f"{r}/sea/force", np.zeros((1, 2, 3), np.float32),
+        add("output", scene.add_frame(f"{r}/sea/output", show_axes=False, position=(0.0, 0.0, lay.L_0)))
+        add("seat", scene.add_cylinder(f"{r}/sea/output/seat", radius=0.06 * s, height=0.01 * s, color=dark,
+                                       position=(0.0, 0.0, -lay.rod_length)))
+        add("rod", scene.add_cylinder(f"{r}/sea/output/rod", radius=0.02 * s, height=lay.rod_length, color=steel,
+                                      position=(0.0, 0.0, -lay.rod_length / 2.0)))
+        add("force", scene.add_arrows(f"{r}/sea/output/force", np.zeros((1, 2, 3), np.float32),
                                       colors=np.array(colormap(0.0), np.uint8), shaft_radius=0.012 * s,
                                       head_radius=0.03 * s, head_length=0.06 * s))
-        add("force_label", scene.add_label(f"{r}/sea/force_label", "F_s", position=(0.1 * s, 0.0, lay.L_0),
-                                           font_screen_scale=0.8))
+        add("force_label", scene.add_label(f"{r}/sea/output/force_label", "F_s",
+                                           position=(FORCE_SIDE * s + 0.05 * s, 0.0, 0.0), font_screen_scale=0.8))
 
     def update(self, phi: float, y_m: float, F_s: float, tau_h: float, now: float | None = None) -> LinkagePose:
         """Move the nodes to the state (``now`` [s], any monotonic clock, paces the labels)."""
@@ -314,15 +321,13 @@ class LinkageScene:
         s = max(lay.d_1, lay.d_2)
         n["arm"].wxyz = p.arm_wxyz
         n["sea"].wxyz = p.sea_wxyz
-        n["nut"].position = (0.0, 0.0, p.nut)
-        n["spring"].position = (0.0, 0.0, p.nut)
+        n["carriage"].position = (0.0, 0.0, p.nut)
         n["spring"].scale = (1.0, 1.0, p.spring_length)
-        n["seat"].position = (0.0, 0.0, p.rod_end)
-        n["rod"].position = (0.0, 0.0, p.L_s - lay.rod_length / 2.0)
-        side = 0.15 * s  # the force arrow runs beside the actuator, further out along x
-        n["force"].points = np.array([[[side, 0.0, p.L_s], [side, 0.0, p.L_s + p.arrow_length]]], np.float32)
+        n["output"].position = (0.0, 0.0, p.L_s)
+        # The F_s arrow starts at the attachment and runs beside the actuator (further out along x).
+        side = FORCE_SIDE * s
+        n["force"].points = np.array([[[side, 0.0, 0.0], [side, 0.0, p.arrow_length]]], np.float32)
         n["force"].colors = np.array(p.force_rgb, np.uint8)
-        n["force_label"].position = (side + 0.05 * s, 0.0, p.L_s + p.arrow_length / 2.0)
         arc = torque_arc_points(lay.torque_arc_radius, p.torque_arc)
         n["torque_arc"].points = arc.astype(np.float32)
         n["torque_arc"].color = p.torque_rgb
