@@ -84,14 +84,27 @@ def canonical_command(args: argparse.Namespace) -> str:
     return shlex.join(parts)
 
 
+def at_bounds(res: TuneResult) -> list[str]:
+    """Tuned fields that ended on an end of their range (the optimum may lie beyond it)."""
+    out = []
+    for a in axes_for(res.controller):
+        v = float(res.best_config[a.name])
+        if math.isclose(v, a.lo, rel_tol=1e-9, abs_tol=1e-300) or math.isclose(v, a.hi, rel_tol=1e-9):
+            out.append(f"{a.name} = {v:g} (range [{a.lo:g}, {a.hi:g}])")
+    return out
+
+
 def comments_for(args: argparse.Namespace, res: TuneResult, workers: int) -> list[str]:
     tuned = [a.name for a in axes_for(res.controller)]
+    bounds = at_bounds(res)
+    extra = [f"[{res.controller}] at the end of its range: {'; '.join(bounds)}"] if bounds else []
     return [
         f"[{res.controller}] made by: {canonical_command(args)}",
         f"[{res.controller}] (exoassist {__version__}, {date.today().isoformat()}, {workers} workers; "
         f"tuned fields: {', '.join(tuned)})",
         f"[{res.controller}] ISE {res.best_ise:.6g} N^2 s over {args.duration:g} s "
         f"(controller defaults: {res.start_ise:.6g} N^2 s); {res.n_runs} simulations, {res.n_failed} failed",
+        *extra,
     ]
 
 
@@ -146,6 +159,8 @@ def main(args: argparse.Namespace) -> int:
     gain = res.start_ise / res.best_ise if res.best_ise > 0 and math.isfinite(res.start_ise) else math.inf
     print(f"{args.controller}: ISE {res.best_ise:.6g} N^2 s (defaults {res.start_ise:.6g}, x{gain:.3g} better) "
           f"after {res.n_runs} simulations; {changed}", file=sys.stdout)
+    for b in at_bounds(res):
+        print(f"note: {b} ended at the end of its range; the ISE optimum may lie beyond it", file=sys.stdout)
     print(f"wrote [{args.controller}] to {Path(out)} (defaults were: "
           + ", ".join(f"{a.name} = {defaults[a.name]}" for a in axes_for(args.controller)) + ")", file=sys.stdout)
     return 0

@@ -65,7 +65,7 @@ def fig_tau_h(path: Path, runs: Mapping[tuple[str, float], FloatArray], trajecto
         ax.set_xlabel("time t [s]")
         ax.set_ylabel("τ_h [N m]")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8, ncol=2)
+        ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
     fig.suptitle("Fig. 5: user torque for different assistance coefficients α")
     return _save(fig, path)
 
