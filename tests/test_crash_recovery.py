@@ -63,16 +63,12 @@ def drive() -> int:
         say("start", run, name)
         sessions.append({"name": name, "sim": sim, "run": run, "n": 0, "settings": settings})
 
-    def on_term(signum: int, frame: object) -> None:
-        store.close()  # flush, end the open runs as "stopped"
-        say("closed", *(f"{s['run']}:{s['n']}" for s in sessions))
-        os._exit(0)
-
-    signal.signal(signal.SIGTERM, on_term)
+    stop = []
+    signal.signal(signal.SIGTERM, lambda signum, frame: stop.append(signum))
     say("ready")
     t0 = time.monotonic()
     tick = 0
-    while True:
+    while not stop:
         tick += 1
         for s in sessions:
             sim = s["sim"]
@@ -95,6 +91,9 @@ def drive() -> int:
         delay = t0 + tick * TICK - time.monotonic()  # real-time pace
         if delay > 0:
             time.sleep(delay)
+    store.close()  # SIGTERM: flush, end the open runs as "stopped"
+    say("closed", *(f"{s['run']}:{s['n']}" for s in sessions))
+    return 0
 
 
 # ---------------------------------------------------------------- the test side

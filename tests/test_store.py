@@ -109,6 +109,9 @@ def test_bad_options_refused(tmp_path: Path) -> None:
         RunStore(tmp_path, synchronous="OFF")  # type: ignore[arg-type]
     with pytest.raises(StoreError, match="no run database"):
         RunStore(tmp_path / "nothing", readonly=True)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(StoreError, match="cannot create the run directory"):
+        RunStore(tmp_path / "file" / "sub")
 
 
 # ---------------------------------------------------------------- round trip

@@ -319,7 +319,7 @@ class RunStore:
             raise ValueError(f"max_backlog_rows must be a positive integer, got {max_backlog_rows!r}")
         self.max_backlog_rows = max_backlog_rows
         self._backlog = 0  # rows queued, not committed
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # re-entrant: close() may run in a signal handler
         self._open: dict[int, _OpenRun] = {}
         self._closed = False
         self._queue: queue.SimpleQueue[tuple[Any, ...] | _Barrier] = queue.SimpleQueue()
@@ -336,11 +336,17 @@ class RunStore:
                 self._check_version(conn)
             self._closed = True  # nothing to write
             return
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"cannot create the run directory {self.path.parent}: {exc}") from exc
         self._acquire_lock()
         try:
             self._conn = self._connect_writer(synchronous)
-            self._next_id = self._recover()
+            try:
+                self._next_id = self._recover()
+            except sqlite3.DatabaseError as exc:
+                raise StoreError(f"{self.path} is not a usable run database: {exc}") from exc
         except BaseException:
             if self._conn is not None:
                 self._conn.close()
@@ -353,7 +359,10 @@ class RunStore:
     # ------------------------------------------------------------------ opening
 
     def _acquire_lock(self) -> None:
-        fd = os.open(str(self.path) + ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(str(self.path) + ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise StoreError(f"cannot create {self.path}.lock: {exc}") from exc
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
