@@ -116,10 +116,8 @@ def observation(params: object, t: float, x: np.ndarray, F_m_prev: float, traj: 
 
 
 def qp_parts(c: object, o: Observation) -> tuple[np.ndarray, ...]:
-    times = o.t + T * np.arange(1, c.config.n_p + 1)  # type: ignore[attr-defined]
-    phi, dphi, _, F_sr = o.preview.sample(times)
-    H, g, lba, uba, F, G, r = c.qp_data(np.array([o.y_m, o.dy_m]), o.F_m_prev, o.phi, o.dphi, phi, dphi, F_sr, o.F_s)  # type: ignore[attr-defined]
-    return tuple(np.asarray(v) for v in (H, g, lba, uba, F, G, r))
+    m = c.qp_matrices(o)  # type: ignore[attr-defined]
+    return tuple(m[k] for k in ("H", "g", "lba", "uba", "F", "G", "r"))
 
 
 def recorded_observations(cfg: dict[str, object], traj: str, duration: float, params: object = P) -> list[Observation]:
@@ -192,7 +190,7 @@ def test_active_bounds_are_a_real_qp_not_clipping() -> None:
     du_unc = np.linalg.solve(H, -g.ravel())  # Eq. (21)
     assert np.any(55.0 + np.cumsum(du_unc) > 60.0 + 1.0) or np.any(55.0 + np.cumsum(du_unc) < -61.0)
     F_m = c.make_step(o)
-    du_qp = c._du  # the optimised moves
+    du_qp = c.planned_moves  # type: ignore[attr-defined]
     F_seq = 55.0 + np.cumsum(du_qp)
     assert np.all(F_seq <= 60.0 + 1e-6) and np.all(F_seq >= -60.0 - 1e-6)
     assert -60.0 <= F_m <= 60.0
@@ -256,3 +254,50 @@ def test_dmc_config_roundtrip() -> None:
     cfg = DmcConfig(n_p=30, n_u=6, lam=1e-3)
     assert DmcConfig.from_mapping(cfg.as_dict()) == cfg
     assert {f.name for f in DmcConfig.tunable()} == {"n_u", "lam"}
+
+
+def test_kkt_certificate() -> None:
+    """kkt_residuals is ~0 at a QP's optimum and flags a wrong point, a wrong sign and infeasibility."""
+    import casadi as ca
+
+    from exoassist.control.dmc import kkt_residuals
+
+    # By hand: min 1/2 x'x - 3 x_0 s.t. -1 <= x_0 <= 1, -1 <= x_0 + x_1 <= 1 (A = [[1, 0], [1, 1]]).
+    # The free optimum (3, 0) is cut to x = (1, 0); stationarity x + g + A' lam = 0 gives
+    # x_1 + lam_1 = 0 -> lam_1 = 0 and x_0 - 3 + lam_0 + lam_1 = 0 -> lam_0 = 2 (> 0: upper bound).
+    H, g = ca.DM.eye(2), ca.DM([-3.0, 0.0])
+    A = ca.DM([[1.0, 0.0], [1.0, 1.0]])
+    lb, ub = ca.DM([-1.0, -1.0]), ca.DM([1.0, 1.0])
+    f = ca.Function("k", [], [kkt_residuals(H, g, A, lb, ub, ca.DM([1.0, 0.0]), ca.DM([2.0, 0.0]))])
+    assert np.max(np.asarray(f()["o0"])) < 1e-15
+    bad_point = np.asarray(kkt_residuals(H, g, A, lb, ub, ca.DM([0.9, 0.0]), ca.DM([2.0, 0.0]))).ravel()
+    assert bad_point[0] > 1e-3  # not stationary
+    wrong_sign = np.asarray(kkt_residuals(H, g, A, lb, ub, ca.DM([1.0, 0.0]), ca.DM([-2.0, 0.0]))).ravel()
+    assert max(wrong_sign) > 1e-3
+    infeasible = np.asarray(kkt_residuals(H, g, A, lb, ub, ca.DM([3.0, 0.0]), ca.DM([0.0, 0.0]))).ravel()
+    assert infeasible[1] > 1e-3
+
+
+def test_a_failed_solve_holds_the_last_command_and_is_counted() -> None:
+    seen = recorded_observations({}, "III", 0.3)
+    c = make_controller("dmc", {})
+    c.setup(ControlContext(P, T))
+    assert c.make_step(seen[10]) != seen[10].F_m_prev
+    c._fast.call = lambda: 1  # type: ignore[attr-defined]  # the compiled call reports an error
+    assert c.make_step(seen[11]) == seen[11].F_m_prev
+    assert c.stats()["qp_failures"] == 1.0
+    assert c.last_prediction is None  # type: ignore[attr-defined]
+
+
+def test_compiled_and_casadi_evaluation_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled C step and CasADi's own evaluation of the same Function give the same moves."""
+    seen = recorded_observations({}, "III", 0.4)[::7]
+    out = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("EXOASSIST_NO_COMPILE", flag)
+        c = make_controller("dmc", {})
+        c.setup(ControlContext(P, T))
+        out[flag] = np.array([c.make_step(o) for o in seen])
+        out[flag + "c"] = c.stats()["compiled"]
+    assert out["1c"] == 0.0
+    assert out["1"] == pytest.approx(out["0"], abs=1e-7)

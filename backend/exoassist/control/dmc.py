@@ -32,13 +32,20 @@ planned trajectory, as the paper's F_sr(k+i).  ``hold``: the future is unknown; 
 motion is extrapolated with constant acceleration, phi(t_k + s) = phi + phi' s + phi'' s^2/2,
 and F_sr(k+i) is Eq. (13) (estimated parameters) on that extrapolation.
 
-Per step: one CasADi Function call builds the QP data, one ``conic`` call solves it.
+Speed: the model's parameters, T, eps and the weights are *inputs* of the symbolic functions,
+so one build serves every parameter set; QP data and QP solve are one fused Function, code
+generated and compiled once per structure (n_p, n_u, preview; cached on disk) and called through
+ctypes on fixed buffers (:mod:`exoassist.model.compiled`); qrqp generates C, the other plugins are
+evaluated by CasADi.  Every solution is checked by its KKT conditions (stationarity, feasibility,
+complementarity and the multipliers' signs), solver-independently; a step that fails the check
+holds the previous command (always feasible) and is counted in :meth:`DmcController.stats`.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cache
 from typing import Any
 
 import casadi as ca
@@ -46,6 +53,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..model import equations as eq
+from ..model.compiled import FastFunction, compile_function
+from ..model.numeric import param_vector
 from ..model.params import Parameters
 from .base import ControlContext, Controller, ControllerConfig, ControllerError, Observation, choice, clip, param
 
@@ -54,6 +63,10 @@ FloatArray = NDArray[np.float64]
 #: QP solvers of CasADi's ``conic`` offered (all ship with the casadi wheel and run silently):
 #: qrqp (CasADi's active-set), daqp (dual active-set), osqp (ADMM; tight tolerances).
 QP_SOLVERS = ("qrqp", "daqp", "osqp")
+#: Plugins whose C code CasADi can generate (the others are evaluated by CasADi).
+CODEGEN_SOLVERS = frozenset({"qrqp"})
+#: KKT tolerances of the solution check (relative; see :func:`kkt_residuals`).
+KKT_TOL = 1e-6
 
 
 @dataclass(frozen=True)
@@ -61,7 +74,7 @@ class DmcConfig(ControllerConfig):
     """Horizons and weights of Eq. (19); the model's friction smoothing."""
 
     n_p: int = param(20, 2, 100, unit="samples", doc="prediction horizon", tune=False, integer=True)
-    n_u: int = param(5, 1, 30, unit="samples", doc="control horizon (moves optimised; then F_m is held)",
+    n_u: int = param(5, 1, 20, unit="samples", doc="control horizon (moves optimised; then F_m is held); <= n_p",
                      integer=True)
     delta: float = param(1.0, 1e-6, 1e6, unit="1/N^2", doc="weight of the squared force error (Eq. 19)",
                          tune=False, log=True)
@@ -79,11 +92,11 @@ class DmcConfig(ControllerConfig):
 
 
 # ----------------------------------------------------------------------------------------------
-# The linearised, discretised model and the DMC matrices (symbolic, built once per setup)
+# The linearised, discretised model and the DMC matrices (symbolic, built once per structure)
 # ----------------------------------------------------------------------------------------------
 
 def _expm(M: Any, squarings: int, order: int = 10) -> Any:
-    """exp(M) by Taylor series of M / 2^squarings, then squaring (symbolic; M small and dense)."""
+    """exp(M) by Taylor series of M / 2^squarings, then squaring (symbolic; M small)."""
     n = M.shape[0]
     A = M / (2.0**squarings)
     term = ca.SX.eye(n)
@@ -96,7 +109,18 @@ def _expm(M: Any, squarings: int, order: int = 10) -> Any:
     return E
 
 
-def _continuous_model(p: Any, eps: float) -> tuple[Any, Any, Any, Any, Any]:
+def squarings_for(params: Parameters, T: float, eps: float) -> int:
+    """Squarings s so that the 1-norm of A T / 2^s is <= 1/4 at every linearisation point.
+
+    |A|_1 <= 1 + (K_s + B_m + B_s + F_cm / eps) / M_m (the friction slope is largest at y_m' = 0);
+    with the Taylor order 10 of :func:`_expm` the truncation error is then below 1e-14.
+    """
+    p = params
+    bound = T * (1.0 + (p.K_s + p.B_m + p.B_s + p.F_cm / eps) / p.M_m)
+    return max(0, math.ceil(math.log2(max(bound, 1e-12) / 0.25)))
+
+
+def _model(p: Any, eps: Any) -> tuple[Any, Any, Any, Any, Any]:
     """Symbols (x, u, d) and expressions f(x, u, d), h(x, d) from Eqs. (12), (15)-(17)."""
     x = ca.SX.sym("x", 2)
     u = ca.SX.sym("F_m")
@@ -108,26 +132,19 @@ def _continuous_model(p: Any, eps: float) -> tuple[Any, Any, Any, Any, Any]:
     return x, u, d, f, F_s
 
 
-def _squarings_for(params: Parameters, T: float, eps: float) -> int:
-    """Squarings s so that the 1-norm of A T / 2^s is <= 1/4 at every linearisation point.
+@cache
+def dmc_matrices_function(n_p: int, n_u: int, squarings: int) -> ca.Function:
+    """The DMC quantities at one sample: (x, u_prev, F_sd, F_s_meas, p, T, eps) -> (G, D, Y_u, dY_d, F, F_s_model).
 
-    |A|_1 <= 1 + (K_s + B_m + B_s + F_cm / eps) / M_m (the friction slope is largest at y_m' = 0).
+    Inputs: x = (y_m [m], y_m' [m/s]) measured, u_prev = F_m(k-1) [N], F_sd(k..k+n_p) [N] (n_p + 1),
+    F_s_meas = measured F_s(k) [N], p the parameter vector (PARAM_NAMES order), T [s], eps [m/s].
+    Outputs: G (n_p x n_u, Eq. 18), D (n_p x n_p), Y_u (n_p), dY_d (n_p), F = Y_u + D dY_d (Eq. 23),
+    and the model's own F_s(k); the prediction of Eq. (22) is F_s_hat(k+1..k+n_p) = G dF_m + F.
     """
-    p = params
-    bound = T * (1.0 + (p.K_s + p.B_m + p.B_s + p.F_cm / eps) / p.M_m)
-    return max(0, math.ceil(math.log2(max(bound, 1e-12) / 0.25)))
-
-
-def build_dmc_matrices(params: Parameters, T: float, n_p: int, n_u: int, eps: float) -> ca.Function:
-    """The DMC quantities at one sample, as a CasADi Function.
-
-    Inputs: x [y_m m, y_m' m/s], u_prev [N] = F_m(k-1), d [n_p+1] = F_sd(k..k+n_p) [N],
-    F_s_meas [N] = measured F_s(k).
-    Outputs: G (n_p x n_u, Eq. 18), D (n_p x n_p), Y_u (n_p), dY_d (n_p), F = Y_u + D dY_d
-    (n_p, Eq. 23) -- the prediction of Eq. (22) is F_s_hat(k+1..k+n_p) = G dF_m + F.
-    """
-    p = params
-    x, u, d, f, h = _continuous_model(p, eps)
+    ps = eq.SymbolicParameters.sym("p")
+    T = ca.SX.sym("T")
+    eps = ca.SX.sym("eps")
+    x, u, d, f, h = _model(ps, eps)
     A = ca.jacobian(f, x)
     B = ca.jacobian(f, u)
     E = ca.jacobian(f, d)
@@ -141,23 +158,22 @@ def build_dmc_matrices(params: Parameters, T: float, n_p: int, n_u: int, eps: fl
     M[0:2, 3] = E
     M[0:2, 5] = f
     M[3, 4] = 1.0
-    Phi_aug = _expm(M * T, _squarings_for(params, T, eps))
+    Phi_aug = _expm(M * T, squarings)
     Phi = Phi_aug[0:2, 0:2]
     Gu = Phi_aug[0:2, 2]
     Gd = Phi_aug[0:2, 3]
-    Gs = Phi_aug[0:2, 4] / T  # times (dd_{j+1} - dd_j)
+    Gs = Phi_aug[0:2, 4] / T  # multiplies (dd_{j+1} - dd_j)
     G1 = Phi_aug[0:2, 5]
     # One step: z+ = Phi z + Gu du + (Gd - Gs) dd_j + Gs dd_{j+1} + G1
 
-    # Step responses (z_0 = 0): to F_m (g_i), to F_sd (q_i), and the free drift.
+    # Step responses from z_0 = 0: to F_m (g_i), to F_sd (q_i), and the free drift.
     z_u = ca.SX.zeros(2, 1)
     z_d = ca.SX.zeros(2, 1)
     z_f = ca.SX.zeros(2, 1)
     g, q, free = [], [], []
     for i in range(1, n_p + 1):
         z_u = ca.mtimes(Phi, z_u) + Gu
-        # unit step of F_sd at sample 1: dd_0 = 0, dd_j = 1 for j >= 1
-        z_d = ca.mtimes(Phi, z_d) + (Gs if i == 1 else Gd)
+        z_d = ca.mtimes(Phi, z_d) + (Gs if i == 1 else Gd)  # unit step of F_sd: dd_0 = 0, dd_j = 1 (j >= 1)
         z_f = ca.mtimes(Phi, z_f) + G1
         g.append(ca.mtimes(C, z_u))
         q.append(ca.mtimes(C, z_d) + Dh)
@@ -170,94 +186,132 @@ def build_dmc_matrices(params: Parameters, T: float, n_p: int, n_u: int, eps: fl
         for j in range(i + 1):
             Dm[i, j] = q[i - j]
 
-    d_all = ca.SX.sym("d", n_p + 1)
+    d_all = ca.SX.sym("F_sd", n_p + 1)
     F_s_meas = ca.SX.sym("F_s_meas")
-    x_k = ca.SX.sym("x_k", 2)
+    x_k = ca.SX.sym("x", 2)
     u_prev = ca.SX.sym("u_prev")
-    subs_from = [x, u, d]
-    subs_to = [x_k, u_prev, d_all[0]]
-    G, Dm, free_v = ca.substitute([G, Dm, ca.vertcat(*free)], subs_from, subs_to)
-    h_k = ca.substitute(h, ca.vertcat(x, d), ca.vertcat(x_k, d_all[0]))
-    Y_u = F_s_meas + free_v  # = h_k + correction + C z_free, correction = F_s_meas - h_k
+    G, Dm, free_v, h_k = ca.substitute([G, Dm, ca.vertcat(*free), h], [x, u, d], [x_k, u_prev, d_all[0]])
+    Y_u = F_s_meas + free_v  # = h_k + C z_free + (F_s_meas - h_k): the DMC output correction
     dY_d = d_all[1:] - d_all[:-1]
     F = Y_u + ca.mtimes(Dm, dY_d)
     return ca.Function(
-        "dmc_matrices", [x_k, u_prev, d_all, F_s_meas], [G, Dm, Y_u, dY_d, F, h_k],
-        ["x", "u_prev", "F_sd", "F_s_meas"], ["G", "D", "Y_u", "dY_d", "F", "F_s_model"],
+        "dmc_matrices", [x_k, u_prev, d_all, F_s_meas, ps.vec, T, eps], [G, Dm, Y_u, dY_d, F, h_k],
+        ["x", "u_prev", "F_sd", "F_s_meas", "p", "T", "eps"], ["G", "D", "Y_u", "dY_d", "F", "F_s_model"],
     )
 
 
-def build_qp_data(params: Parameters, T: float, cfg: DmcConfig) -> ca.Function:
-    """Inputs of the step -> QP data (H, g, lba, uba) of Eq. (19)-(20) and the prediction parts.
+def build_dmc_matrices(params: Parameters, T: float, n_p: int, n_u: int, eps: float) -> ca.Function:
+    """:func:`dmc_matrices_function` with the parameters, T and eps fixed: (x, u_prev, F_sd, F_s_meas) -> ..."""
+    f = dmc_matrices_function(n_p, n_u, squarings_for(params, T, eps))
+    x, u_prev, d, F_s = ca.MX.sym("x", 2), ca.MX.sym("u_prev"), ca.MX.sym("F_sd", n_p + 1), ca.MX.sym("F_s_meas")
+    outs = f(x, u_prev, d, F_s, ca.DM(param_vector(params)), T, eps)
+    return ca.Function("dmc_matrices_fixed", [x, u_prev, d, F_s], list(outs), ["x", "u_prev", "F_sd", "F_s_meas"],
+                       f.name_out())
 
-    ``known``: (x, u_prev, phi0, dphi0, phi[n_p], dphi[n_p], F_sr[n_p], F_s_meas).
-    ``hold``:  (x, u_prev, phi0, dphi0, ddphi0, alpha, F_s_meas); the future is extrapolated.
-    Outputs: H (n_u x n_u), g (n_u), lba, uba (n_u), F (n_p), G (n_p x n_u), r (n_p) = F_sr ahead.
+
+#: Inputs of the step, in order, besides the preview-specific motion (see :func:`qp_data_function`).
+COMMON_INPUTS = ("x", "u_prev", "phi0", "dphi0", "ddphi0", "alpha", "F_s_meas", "p", "T", "eps", "weights")
+
+
+@cache
+def qp_data_function(n_p: int, n_u: int, squarings: int, preview: str) -> ca.Function:
+    """Step inputs -> the QP data of Eqs. (19)-(20) and the prediction parts.
+
+    Inputs: COMMON_INPUTS (weights = (delta, lam)), then for ``known`` the planned motion at
+    t_k + i T, i = 1..n_p: phi, dphi, ddphi.  For ``hold`` the motion ahead is extrapolated from
+    (phi0, dphi0, ddphi0) with constant acceleration.  F_sr(k+i) is Eq. (13) of that motion with
+    the model's (estimated) parameters, F_sd(k+i) is Eq. (17).
+    Outputs: H (n_u x n_u), g (n_u), lba, uba (n_u) of min 1/2 dU'H dU + g'dU, lba <= L dU <= uba;
+    F (n_p), G (n_p x n_u), r = F_sr(k+1..k+n_p) (n_p).
     """
-    p = params
-    n_p, n_u = int(cfg.n_p), int(cfg.n_u)
-    mats = build_dmc_matrices(params, T, n_p, n_u, cfg.friction_eps)
-    x_k = ca.SX.sym("x", 2)
-    u_prev = ca.SX.sym("u_prev")
-    F_s_meas = ca.SX.sym("F_s_meas")
-    phi0, dphi0 = ca.SX.sym("phi0"), ca.SX.sym("dphi0")
-    if cfg.preview == "known":
-        phi = ca.SX.sym("phi", n_p)
-        dphi = ca.SX.sym("dphi", n_p)
-        r = ca.SX.sym("F_sr", n_p)
-        inputs = [x_k, u_prev, phi0, dphi0, phi, dphi, r, F_s_meas]
-        names = ["x", "u_prev", "phi0", "dphi0", "phi", "dphi", "F_sr", "F_s_meas"]
-    else:
-        ddphi0, alpha = ca.SX.sym("ddphi0"), ca.SX.sym("alpha")
-        s = T * np.arange(1, n_p + 1)
+    mats = dmc_matrices_function(n_p, n_u, squarings)
+    ps = eq.SymbolicParameters.sym("p")
+    x_k, u_prev, F_s_meas = ca.SX.sym("x", 2), ca.SX.sym("u_prev"), ca.SX.sym("F_s_meas")
+    phi0, dphi0, ddphi0, alpha = (ca.SX.sym(n) for n in ("phi0", "dphi0", "ddphi0", "alpha"))
+    T, eps, w = ca.SX.sym("T"), ca.SX.sym("eps"), ca.SX.sym("weights", 2)
+    inputs = [x_k, u_prev, phi0, dphi0, ddphi0, alpha, F_s_meas, ps.vec, T, eps, w]
+    names = list(COMMON_INPUTS)
+    if preview == "known":
+        phi, dphi, ddphi = ca.SX.sym("phi", n_p), ca.SX.sym("dphi", n_p), ca.SX.sym("ddphi", n_p)
+        inputs += [phi, dphi, ddphi]
+        names += ["phi", "dphi", "ddphi"]
+    elif preview == "hold":
+        s = T * ca.DM(np.arange(1, n_p + 1, dtype=float))
         phi = phi0 + dphi0 * s + 0.5 * ddphi0 * s**2
         dphi = dphi0 + ddphi0 * s
-        r = ca.vertcat(*[eq.reference_force(p, alpha, phi[i], dphi[i], ddphi0) for i in range(n_p)])
-        inputs = [x_k, u_prev, phi0, dphi0, ddphi0, alpha, F_s_meas]
-        names = ["x", "u_prev", "phi0", "dphi0", "ddphi0", "alpha", "F_s_meas"]
-    d_all = ca.vertcat(eq.disturbance_force(p, phi0, dphi0),
-                       *[eq.disturbance_force(p, phi[i], dphi[i]) for i in range(n_p)])
-    G, _, _, _, F, _ = mats(x_k, u_prev, d_all, F_s_meas)
-    dl, lam = float(cfg.delta), float(cfg.lam)
-    H = 2.0 * (dl * ca.mtimes(G.T, G) + lam * ca.SX.eye(n_u))
-    grad = 2.0 * dl * ca.mtimes(G.T, F - r)
-    lba = ca.repmat(p.F_m_min - u_prev, n_u, 1)
-    uba = ca.repmat(p.F_m_max - u_prev, n_u, 1)
+        ddphi = ca.repmat(ddphi0, n_p, 1)
+    else:
+        raise ControllerError(f"preview: must be one of known, hold, got {preview!r}")
+    r = ca.vertcat(*[eq.reference_force(ps, alpha, phi[i], dphi[i], ddphi[i]) for i in range(n_p)])
+    d_all = ca.vertcat(eq.disturbance_force(ps, phi0, dphi0),
+                       *[eq.disturbance_force(ps, phi[i], dphi[i]) for i in range(n_p)])
+    G, _, _, _, F, _ = mats(x_k, u_prev, d_all, F_s_meas, ps.vec, T, eps)
+    delta, lam = w[0], w[1]
+    H = 2.0 * (delta * ca.mtimes(G.T, G) + lam * ca.SX.eye(n_u))
+    grad = 2.0 * delta * ca.mtimes(G.T, F - r)
+    lba = ca.repmat(ps.F_m_min - u_prev, n_u, 1)
+    uba = ca.repmat(ps.F_m_max - u_prev, n_u, 1)
     return ca.Function("dmc_qp_data", inputs, [H, grad, lba, uba, F, G, r], names,
                        ["H", "g", "lba", "uba", "F", "G", "r"])
 
 
 def build_qp_solver(n_u: int, plugin: str) -> ca.Function:
-    """The bound-constrained QP min 1/2 dU' H dU + g' dU s.t. lba <= L dU <= uba, L lower-triangular ones."""
+    """The QP min 1/2 dU' H dU + g' dU s.t. lba <= L dU <= uba (L lower-triangular ones) as a CasADi conic."""
     H_sp = ca.Sparsity.dense(n_u, n_u)
     A_sp = ca.Sparsity.lower(n_u)
     opts: dict[str, Any] = {"error_on_fail": False}
     if plugin == "qrqp":
-        opts.update(print_iter=False, print_header=False, print_info=False)
+        opts.update(print_iter=False, print_header=False, print_info=False, max_iter=200)
     elif plugin == "osqp":
         opts.update(warm_start_primal=True, warm_start_dual=True,
-                    osqp={"verbose": False, "eps_abs": 1e-8, "eps_rel": 1e-8, "polish": False, "max_iter": 20000})
-    return ca.conic("dmc_qp", plugin, {"h": H_sp, "a": A_sp}, opts)
+                    osqp={"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "polish": False, "max_iter": 20000})
+    elif plugin not in QP_SOLVERS:
+        raise ControllerError(f"qp_solver: must be one of {', '.join(QP_SOLVERS)}, got {plugin!r}")
+    return ca.conic(f"dmc_qp_{plugin}", plugin, {"h": H_sp, "a": A_sp}, opts)
 
 
-def build_step_function(data: ca.Function, qp: ca.Function, n_u: int) -> ca.Function:
-    """The whole step as one CasADi call: packed inputs -> packed (dF_m, lam_a, F_s_hat).
+def kkt_residuals(H: Any, g: Any, A: Any, lba: Any, uba: Any, du: Any, lam: Any) -> Any:
+    """(stationarity, infeasibility, complementarity) of a QP solution, each relative (dimensionless).
 
-    Input: the inputs of ``data`` followed by the warm start (dF_m0 [n_u], lam_a0 [n_u]), all
-    concatenated into one vector (one numpy->CasADi conversion per step).  Output: the QP's
-    solution dF_m [n_u], its constraint multipliers [n_u] and the prediction of Eq. (22),
-    F_s_hat = G dF_m + F [n_p], concatenated.
+    Stationarity |H du + g + A' lam|_inf / (1 + |g|_inf + |H du|_inf); infeasibility: the largest
+    bound violation of A du over (1 + |lba| + |uba|); complementarity: the largest
+    max(lam, 0) (uba - A du) + max(-lam, 0) (A du - lba) over (1 + |g|_inf)(1 + |uba - lba|)
+    (CasADi's sign convention: lam > 0 at an upper, < 0 at a lower bound).
     """
-    sizes = [data.numel_in(i) for i in range(data.n_in())] + [n_u, n_u]
-    z = ca.MX.sym("z", sum(sizes))
-    parts = ca.vertsplit(z, list(np.cumsum([0, *sizes])))
-    ins = [ca.reshape(parts[i], data.size_in(i)) for i in range(data.n_in())]
+    Adu = ca.mtimes(A, du)
+    Hdu = ca.mtimes(H, du)
+    stat = ca.norm_inf(Hdu + g + ca.mtimes(A.T, lam)) / (1.0 + ca.norm_inf(g) + ca.norm_inf(Hdu))
+    scale_b = 1.0 + ca.norm_inf(lba) + ca.norm_inf(uba)
+    infeas = ca.mmax(ca.vertcat(ca.fmax(Adu - uba, 0.0), ca.fmax(lba - Adu, 0.0))) / scale_b
+    comp_v = ca.fmax(lam, 0.0) * (uba - Adu) + ca.fmax(-lam, 0.0) * (Adu - lba)
+    comp = ca.mmax(ca.fabs(comp_v)) / ((1.0 + ca.norm_inf(g)) * (1.0 + ca.norm_inf(uba - lba)))
+    return ca.vertcat(stat, infeas, comp)
+
+
+@cache
+def step_function(n_p: int, n_u: int, squarings: int, preview: str, plugin: str) -> ca.Function:
+    """The whole step as one Function: the QP data of :func:`qp_data_function`, solved, checked.
+
+    Inputs: those of :func:`qp_data_function` plus the warm start du0, lam0 (n_u each).
+    Outputs: du = dF_m(k..k+n_u-1) [N], lam_a (multipliers), pred = F_s_hat(k+1..k+n_p) of Eq. (22)
+    [N], kkt = :func:`kkt_residuals` of the solution.
+    """
+    data = qp_data_function(n_p, n_u, squarings, preview)
+    ins = [ca.MX.sym(data.name_in(i), data.sparsity_in(i)) for i in range(data.n_in())]
+    du0, lam0 = ca.MX.sym("du0", n_u), ca.MX.sym("lam0", n_u)
     H, g, lba, uba, F, G, _ = data(*ins)
     A = ca.DM(np.tril(np.ones((n_u, n_u))))
-    sol = qp(h=H, g=g, a=A, lba=lba, uba=uba, x0=parts[-2], lam_a0=parts[-1])
-    out = ca.vertcat(sol["x"], sol["lam_a"], F + ca.mtimes(G, sol["x"]))
-    return ca.Function("dmc_step", [z], [out], ["z"], ["out"])
+    qp = build_qp_solver(n_u, plugin)
+    sol = qp(h=H, g=g, a=A, lba=lba, uba=uba, x0=du0, lam_a0=lam0)
+    du, lam = sol["x"], sol["lam_a"]
+    outs = [du, lam, F + ca.mtimes(G, du), kkt_residuals(H, g, A, lba, uba, du, lam)]
+    return ca.Function(f"dmc_step_{preview}_{plugin}_{n_p}_{n_u}_{squarings}", [*ins, du0, lam0], outs,
+                       [*data.name_in(), "du0", "lam0"], ["du", "lam_a", "pred", "kkt"])
 
+
+# ----------------------------------------------------------------------------------------------
+# The controller
+# ----------------------------------------------------------------------------------------------
 
 class DmcController(Controller):
     """``dmc``: dynamic matrix control on the model re-linearised at every sample (Eqs. 18-23)."""
@@ -267,64 +321,130 @@ class DmcController(Controller):
 
     def __init__(self, config: ControllerConfig | None = None) -> None:
         super().__init__(config)
-        self._step: ca.Function | None = None
+        self._fast: FastFunction | None = None
         self._times: FloatArray = np.zeros(0)
+        self._sampler: Any = None
+        self._sampler_preview: Any = None
         self.reset()
+
+    @property
+    def cfg(self) -> DmcConfig:
+        return self.config  # type: ignore[return-value]
 
     def setup(self, ctx: ControlContext) -> None:
         super().setup(ctx)
-        cfg: DmcConfig = self.config  # type: ignore[assignment]
-        n_u = int(cfg.n_u)
-        self.qp_data = build_qp_data(ctx.params_est, ctx.control_period, cfg)
-        self.qp_solver = build_qp_solver(n_u, cfg.qp_solver)
-        self._step = build_step_function(self.qp_data, self.qp_solver, n_u)
-        self._times = ctx.control_period * np.arange(1, int(cfg.n_p) + 1, dtype=float)
+        cfg = self.cfg
+        n_p, n_u = int(cfg.n_p), int(cfg.n_u)
+        T = float(ctx.control_period)
+        self._squarings = squarings_for(ctx.params_est, T, cfg.friction_eps)
+        f = step_function(n_p, n_u, self._squarings, cfg.preview, cfg.qp_solver)
+        self._fast = k = compile_function(f, compile=cfg.qp_solver in CODEGEN_SOLVERS)
+        k.input("p")[:] = param_vector(ctx.params_est)
+        k.input("T")[:] = T
+        k.input("eps")[:] = cfg.friction_eps
+        k.input("weights")[:] = (cfg.delta, cfg.lam)
+        self._in = {name: k.input(name) for name in k.input_names}
+        self._own_motion = tuple(self._in[n] for n in ("phi", "dphi", "ddphi")) if cfg.preview == "known" else ()
+        self._out = {name: k.output(name) for name in k.output_names}
+        self._times = T * np.arange(1, n_p + 1, dtype=float)
+        self._sampler = None
+        self._sampler_preview = None
         self.reset()
 
+    @property
+    def compiled(self) -> bool:
+        """True when the step runs as compiled C (qrqp and a C compiler at hand)."""
+        return self._fast is not None and self._fast.compiled
+
     def reset(self) -> None:
-        n_u = int(self.config.n_u)  # type: ignore[attr-defined]
+        n_u = int(self.cfg.n_u)
         self._du = np.zeros(n_u)
-        self._lam_a = np.zeros(n_u)
+        self._lam = np.zeros(n_u)
         self._n_steps = 0
         self._n_fail = 0
         self._n_active = 0
-        #: F_s_hat(k+1..k+n_p) of Eq. (22) for the last move chosen [N]
+        self._kkt_max = 0.0
+        #: F_s_hat(k+1..k+n_p) of Eq. (22) for the last move chosen [N] (None after a failed step)
         self.last_prediction: FloatArray | None = None
 
-    def make_step(self, obs: Observation) -> float:
-        assert self.ctx is not None and self._step is not None, "setup() first"
-        cfg: DmcConfig = self.config  # type: ignore[assignment]
-        n_u = int(cfg.n_u)
-        u_prev = clip(float(obs.F_m_prev), self.ctx)
-        head = [obs.y_m, obs.dy_m, u_prev, obs.phi, obs.dphi]
-        if cfg.preview == "known":
-            phi, dphi, _, F_sr = obs.preview.sample(obs.t + self._times)
-            z = np.concatenate((head, phi, dphi, F_sr, (obs.F_s,), self._du[1:], (0.0,), self._lam_a[1:], (0.0,)))
+    # -- inputs ----------------------------------------------------------------------------------
+    def _load_motion(self, obs: Observation) -> None:
+        """The planned motion at t_k + i T into the step's inputs (``known`` preview)."""
+        assert self._fast is not None
+        preview = obs.preview
+        if preview is not self._sampler_preview:
+            factory = getattr(preview, "motion_sampler", None)
+            self._sampler = factory(self._times) if factory is not None else None
+            self._sampler_preview = preview
+            src = self._own_motion if self._sampler is None else (self._sampler.phi, self._sampler.dphi,
+                                                                  self._sampler.ddphi)
+            for name, arr in zip(("phi", "dphi", "ddphi"), src, strict=True):
+                self._fast.bind_input(name, arr)
+        if self._sampler is not None:
+            self._sampler.sample(obs.t)
         else:
-            z = np.concatenate((head, (obs.ddphi, obs.alpha, obs.F_s), self._du[1:], (0.0,), self._lam_a[1:], (0.0,)))
-        out = np.asarray(self._step(z)).ravel()
+            phi, dphi, ddphi, _ = preview.sample(obs.t + self._times)
+            for buf, v in zip(self._own_motion, (phi, dphi, ddphi), strict=True):
+                buf[:] = v
+
+    def _load_inputs(self, obs: Observation, u_prev: float) -> None:
+        i = self._in
+        i["x"][0], i["x"][1] = obs.y_m, obs.dy_m
+        i["u_prev"][0] = u_prev
+        i["phi0"][0], i["dphi0"][0], i["ddphi0"][0] = obs.phi, obs.dphi, obs.ddphi
+        i["alpha"][0] = obs.alpha
+        i["F_s_meas"][0] = obs.F_s
+        # warm start: the previous moves and multipliers shifted by one sample
+        i["du0"][:-1], i["du0"][-1] = self._du[1:], 0.0
+        i["lam0"][:-1], i["lam0"][-1] = self._lam[1:], 0.0
+        if self.cfg.preview == "known":
+            self._load_motion(obs)
+
+    def qp_matrices(self, obs: Observation) -> dict[str, FloatArray]:
+        """The QP data (H, g, lba, uba, F, G, r) this controller would build for ``obs`` (for inspection)."""
+        assert self.ctx is not None and self._fast is not None, "setup() first"
+        self._load_inputs(obs, clip(float(obs.F_m_prev), self.ctx))
+        data = qp_data_function(int(self.cfg.n_p), int(self.cfg.n_u), self._squarings, self.cfg.preview)
+        args = [self._fast.inputs[self._fast.input_names.index(n)] for n in data.name_in()]
+        res = data.call([ca.DM(a) for a in args])
+        return {n: np.asarray(v) for n, v in zip(data.name_out(), res, strict=True)}
+
+    # -- the step --------------------------------------------------------------------------------
+    def make_step(self, obs: Observation) -> float:
+        assert self.ctx is not None and self._fast is not None, "setup() first"
+        n_u = int(self.cfg.n_u)
+        u_prev = clip(float(obs.F_m_prev), self.ctx)
+        self._load_inputs(obs, u_prev)
+        status = self._fast.call()
         self._n_steps += 1
-        du, lam_a = out[:n_u], out[n_u : 2 * n_u]
-        F_m = u_prev + np.cumsum(du)
-        tol = 1e-6 * (self.ctx.F_m_max - self.ctx.F_m_min)
-        ok = (bool(self._step.stats().get("success", False)) and bool(np.all(np.isfinite(out)))
-              and bool(np.all(F_m >= self.ctx.F_m_min - tol)) and bool(np.all(F_m <= self.ctx.F_m_max + tol)))
+        out = self._out
+        du, lam, kkt = out["du"], out["lam_a"], out["kkt"]
+        ok = status == 0 and bool(np.all(np.isfinite(du)) and np.all(np.isfinite(lam)) and np.all(kkt <= KKT_TOL))
         if not ok:
-            # Counted in stats(); hold the last command (always feasible) and start the next warm start cold.
+            # Counted in stats(); hold the last command (always feasible); the next warm start is cold.
             self._n_fail += 1
             self._du = np.zeros(n_u)
-            self._lam_a = np.zeros(n_u)
+            self._lam = np.zeros(n_u)
             self.last_prediction = None
             return u_prev
-        self._du, self._lam_a = du, lam_a
-        if np.any(np.abs(lam_a) > 0.0):
+        self._kkt_max = max(self._kkt_max, float(np.max(kkt)))
+        self._du = du.copy()
+        self._lam = lam.copy()
+        if np.any(lam != 0.0):
             self._n_active += 1
-        self.last_prediction = out[2 * n_u :]
-        return clip(float(F_m[0]), self.ctx)
+        self.last_prediction = out["pred"].copy()
+        return clip(u_prev + float(du[0]), self.ctx)
+
+    @property
+    def planned_moves(self) -> FloatArray:
+        """dF_m(k..k+n_u-1) [N] chosen at the last step."""
+        return self._du.copy()
 
     def stats(self) -> dict[str, float]:
         return {
             "steps": float(self._n_steps),
             "qp_failures": float(self._n_fail),
             "steps_with_active_bounds": float(self._n_active),
+            "max_kkt_residual": self._kkt_max,
+            "compiled": float(self.compiled),
         }
