@@ -27,10 +27,15 @@ At each sample k (period T) the controller
    i < n_u, as a QP with a real solver (CasADi ``conic``, default qrqp), warm-started with
    the previous solution shifted by one sample.  The first move is applied.
 
-Preview ``known``: the future F_sr(k+i) and the arm motion (hence F_sd(k+i)) come from the
-planned trajectory, as the paper's F_sr(k+i).  ``hold``: the future is unknown; the measured
-motion is extrapolated with constant acceleration, phi(t_k + s) = phi + phi' s + phi'' s^2/2,
-and F_sr(k+i) is Eq. (13) (estimated parameters) on that extrapolation.
+Preview ``known``: the planned arm motion at t_k + i T (the preview's motion sampler when it has
+one, else ``preview.sample``) gives F_sd(k+i) (Eq. 17) and F_sr(k+i) (Eq. 13 with the model's
+estimated parameters and the measured alpha), the paper's known future reference.  ``hold``: the
+future is unknown; the measured motion is extrapolated with constant acceleration,
+phi(t_k + s) = phi + phi' s + phi'' s^2/2, and F_sd, F_sr follow from that extrapolation.
+
+Limits (measured, see tests/test_dmc.py): the linearised friction is exact only while y_m' keeps
+its sign over the horizon; the prediction of Eq. (22) matches the plant within 1 % of the force
+swing in that case.  When the motor reverses, the re-linearisation at the next sample corrects it.
 
 Speed: the model's parameters, T, eps and the weights are *inputs* of the symbolic functions,
 so one build serves every parameter set; QP data and QP solve are one fused Function, code
