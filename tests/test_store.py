@@ -162,12 +162,19 @@ def test_any_batching_gives_the_same_samples_and_metrics(tmp_path_factory: pytes
 def test_csv_header_and_values(store: RunStore) -> None:
     data = rows(0, 3000)
     r = store.start_run("s", {})
-    store.append(r, data)
+    for k0, k1 in ((0, 1001), (1001, 1500), (1500, 3000)):  # three chunks
+        store.append(r, data[k0:k1])
+        store.flush()
     text = "".join(store.iter_csv(r, rows_per_piece=500))
     lines = text.splitlines()
     assert lines[0] == ",".join(COLUMNS) == "t,phi,dphi,ddphi,y_m,dy_m,F_m,F_s,F_sr,error,tau_req,tau_e,tau_h"
     parsed = np.array([[float(x) for x in rec] for rec in csv.reader(io.StringIO("\n".join(lines[1:])))])
     assert np.array_equal(parsed, data)  # shortest round-trip repr: exact
+    for stride in (2, 7, 1000, 5000):
+        lines = "".join(store.iter_csv(r, rows_per_piece=100, stride=stride)).splitlines()
+        assert np.array_equal(np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]]), data[::stride])
+    with pytest.raises(ValueError, match="stride"):
+        store.iter_csv(r, stride=0)
     empty = store.start_run("s", {})
     assert "".join(store.iter_csv(empty)) == ",".join(COLUMNS) + "\n"
 
@@ -498,6 +505,10 @@ def test_api_list_get_export(client: TestClient, store: RunStore) -> None:
     assert lines[0] == ",".join(COLUMNS) and len(lines) == 301
     assert np.array_equal(np.array([[float(x) for x in ln.split(",")] for ln in lines[1:]]), data)
     assert client.get("/api/runs", params={"session": "other"}).json() == []
+    every = client.get(f"/api/runs/{r}/export.csv", params={"stride": 100}).text.splitlines()
+    assert len(every) == 4 and every[1:] == lines[1::100]
+    for bad in (0, -1, 10**6, "x"):
+        assert client.get(f"/api/runs/{r}/export.csv", params={"stride": bad}).status_code == 422
 
 
 @pytest.mark.parametrize("path", ["0", "-1", "abc", "1.5", "1e3", str(2**63), "9" * 40, "%00", "..%2f1"])

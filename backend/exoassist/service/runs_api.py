@@ -119,9 +119,13 @@ def get_run(run_id: RunId, store: StoreDep) -> dict[str, Any]:
     responses={**_404, 200: {"content": {"text/csv": {}}, "description": "header t,phi,...,tau_h; one line a sample"}},
     summary="The run's samples as CSV, with the columns of `exoassist simulate`",
 )
-def export_csv(run_id: RunId, store: StoreDep) -> StreamingResponse:
+def export_csv(
+    run_id: RunId,
+    store: StoreDep,
+    stride: Annotated[int, Query(ge=1, le=100_000, description="every stride-th sample only (1: all)")] = 1,
+) -> StreamingResponse:
     try:
-        pieces = store.iter_csv(run_id)
+        pieces = store.iter_csv(run_id, stride=stride)
     except UnknownRunError as exc:
         raise HTTPException(status_code=404, detail=str(exc)) from exc
     except StoreError as exc:

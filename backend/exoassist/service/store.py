@@ -763,22 +763,26 @@ class RunStore:
             return np.empty((0, NCOL))
         return np.concatenate(parts) if len(parts) > 1 else parts[0].copy()
 
-    def iter_csv(self, run_id: int, rows_per_piece: int = 2048) -> Iterator[str]:
+    def iter_csv(self, run_id: int, rows_per_piece: int = 2048, stride: int = 1) -> Iterator[str]:
         """The run as CSV text in pieces: header ``t,phi,...,tau_h`` then one line per sample
-        (floats in shortest round-trip form).  UnknownRunError at the call, not at iteration."""
+        (floats in shortest round-trip form, so the values read back exactly); with ``stride``
+        > 1 only samples k = 0, stride, 2 stride, ... (for plotting long runs).
+        UnknownRunError at the call, not at iteration."""
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"stride must be a positive integer, got {stride!r}")
         chunks = self._iter_chunks(run_id)
 
         def gen() -> Iterator[str]:
             yield ",".join(COLUMNS) + "\n"
             buf: list[str] = []
-            count = 0
+            k = 0  # index of the chunk's first sample
             for c in chunks:
-                for r in c.tolist():
-                    buf.append(",".join(map(repr, r)))
-                count += c.shape[0]
-                if count >= rows_per_piece:
+                sel = c if stride == 1 else c[(-k) % stride::stride]
+                k += c.shape[0]
+                buf.extend(",".join(map(repr, r)) for r in sel.tolist())
+                if len(buf) >= rows_per_piece:
                     yield "\n".join(buf) + "\n"
-                    buf, count = [], 0
+                    buf = []
             if buf:
                 yield "\n".join(buf) + "\n"
 
