@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from ..model.compiled import FastFunction, compile_function
 from ..model.numeric import param_vector
+from ..model.params import Parameters
 from .base import ControlContext, Controller, ControllerConfig, ControllerError, Observation, choice, clip, param
 from .nmpc_model import SCALE_F, Layout, hold_function, rk4_stability_margin, rti_function, sqp_solver
 
@@ -44,8 +45,32 @@ FloatArray = NDArray[np.float64]
 VIOLATION_TOL = 1e-6
 #: SQP iterations of the first sample after a reset (a cold start).
 COLD_START_ITER = 8
-#: Largest stable |lambda h| of RK4 accepted for the prediction model.
+#: Largest |lambda h| of RK4 accepted for the prediction model (RK4's real-axis limit is 2.785).
 RK4_LIMIT = 2.5
+
+
+def stable_eps(lay: Layout, pe: Parameters, eps: float) -> float:
+    """``eps`` [m/s], raised if needed so that the RK4 prediction stays stable (|lambda h| <= RK4_LIMIT).
+
+    The smooth friction F_cm tanh(v / eps) has slope F_cm / eps at v = 0, which makes the prediction
+    model stiff for small eps; rather than refuse such settings, the smallest stable eps is used.
+    """
+    def margin(e: float) -> float:
+        return rk4_stability_margin(lay, pe.M_m, pe.K_s, pe.B_s, pe.B_m, pe.F_cm, e)
+
+    if margin(eps) <= RK4_LIMIT:
+        return eps
+    if margin(math.inf) > RK4_LIMIT:
+        raise ControllerError(
+            f"rk4_steps: {lay.rk4_steps} RK4 step(s) per {lay.T * 1e3:g} ms make the prediction of this actuator "
+            f"unstable even without friction (|lambda h| = {margin(math.inf):.2f} > {RK4_LIMIT}); raise rk4_steps")
+    lo, hi = eps, eps
+    while margin(hi) > RK4_LIMIT:
+        lo, hi = hi, hi * 2.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if margin(mid) > RK4_LIMIT else (lo, mid)
+    return hi
 
 
 class SolverError(RuntimeError):
@@ -59,9 +84,10 @@ class NmpcConfig(ControllerConfig):
     n_p: int = param(20, 5, 80, integer=True, tune=False, doc="prediction horizon in control periods")
     delta: float = param(1.0, 1e-3, 1e3, log=True, doc="weight delta of the squared force error, Eq. (19)")
     lam: float = param(1e-6, 1e-10, 1.0, log=True, doc="weight lambda of the squared Delta F_m, Eq. (19)")
-    eps: float = param(3e-3, 1e-4, 1.0, unit="m/s", log=True, tune=False,
-                       doc="velocity scale of smooth_sign (tanh) for dry friction in the prediction model")
-    rk4_steps: int = param(1, 1, 8, integer=True, tune=False, doc="RK4 steps per control period in the prediction")
+    eps: float = param(1e-3, 1e-4, 1.0, unit="m/s", log=True, tune=False,
+                       doc="velocity scale of smooth_sign (tanh) for dry friction in the prediction model "
+                           "(raised if needed to keep the RK4 prediction stable; see stats eps_used)")
+    rk4_steps: int = param(2, 1, 8, integer=True, tune=False, doc="RK4 steps per control period in the prediction")
     sqp_iter: int = param(1, 1, 10, integer=True, tune=False, doc="SQP iterations per sample (1 = real-time iteration)")
     preview: str = choice("known", ("known", "hold"), doc="future motion known (planned) or held (extrapolated)")
     solver: str = choice("rti", ("rti", "sqpmethod"), doc="compiled Gauss-Newton RTI or CasADi sqpmethod")
@@ -96,15 +122,11 @@ class NmpcController(Controller):
         cfg = self.cfg
         lay = Layout(int(cfg.n_p), int(cfg.rk4_steps), float(ctx.control_period))
         pe = ctx.params_est
-        margin = rk4_stability_margin(lay, pe.M_m, pe.K_s, pe.B_s, pe.B_m, pe.F_cm, cfg.eps)
-        if margin > RK4_LIMIT:
-            raise ControllerError(
-                f"eps: {cfg.eps:g} m/s makes the prediction model too stiff for {lay.rk4_steps} RK4 step(s) per "
-                f"{lay.T * 1e3:g} ms (|lambda h| = {margin:.2f} > {RK4_LIMIT}); raise eps or rk4_steps")
+        self.eps_used = stable_eps(lay, pe, float(cfg.eps))
         self.layout = lay
         self._offsets = lay.stage_offsets()
         p = param_vector(pe)
-        self._weights = np.array([cfg.delta, cfg.lam, cfg.eps])
+        self._weights = np.array([cfg.delta, cfg.lam, self.eps_used])
         if cfg.solver == "rti":
             k = self._kernel = compile_function(rti_function(lay.n_p, lay.rk4_steps, lay.T))
             k.input("p")[:] = p
@@ -150,7 +172,6 @@ class NmpcController(Controller):
             return self.solve(obs)
         except SolverError:
             self._n_failures += 1
-            self._cold = True
             return self.fallback_command(obs)
 
     def fallback_command(self, obs: Observation) -> float:
@@ -166,14 +187,18 @@ class NmpcController(Controller):
         """The last successful plan shifted to this sample: inputs [N] still ahead, or None."""
         if not self._have_plan:
             return None
-        return self._plan[self._plan_age + 1 :]
+        return self._plan[self._plan_age + 1 :].copy()
 
     def solve(self, obs: Observation) -> float:
         """Solve the NMPC problem for ``obs``; the first input [N]; raises SolverError on failure."""
         assert self.ctx is not None and self.layout is not None, "setup() first"
         t0 = time.perf_counter()
-        self._fill_motion(obs)
-        F_m = self._solve_rti(obs) if self._kernel is not None else self._solve_sqp(obs)
+        try:
+            self._fill_motion(obs)
+            F_m = self._solve_rti(obs) if self._kernel is not None else self._solve_sqp(obs)
+        except SolverError:
+            self._cold = True  # the warm start may be garbage: start the next solve afresh
+            raise
         dt = time.perf_counter() - t0
         self._n_steps += 1
         self._t_last = dt
@@ -303,4 +328,5 @@ class NmpcController(Controller):
             "solve_ms_mean": self._t_sum / n * 1e3,
             "solve_ms_max": self._t_max * 1e3,
             "compiled": float(self._kernel is not None and self._kernel.compiled),
+            "eps_used": float(getattr(self, "eps_used", self.cfg.eps)),
         }
