@@ -16,10 +16,13 @@ commands for a session are applied in the order they were sent.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
-import multiprocessing as mp
 import os
 import signal
+import socket
+import subprocess
+import sys
 import time
 import traceback
 from concurrent.futures import ThreadPoolExecutor
@@ -230,62 +233,87 @@ def _worker_main(conn: Connection) -> None:
 
 
 class ProcessWorker:
-    """A WorkerCore in its own process (spawned, so no state is inherited)."""
+    """A WorkerCore in its own Python process, talking over a socket pair.
+
+    The child is a fresh interpreter (``python -c``) that imports only this module, never the
+    parent's ``__main__`` (unlike multiprocessing's spawn), so any script or server that
+    creates the app may start workers.  The child ends when the parent closes the socket or
+    dies (EOF), and ignores SIGINT/SIGTERM so a signal to the whole process group leaves the
+    shutdown to the server.
+    """
 
     def __init__(self) -> None:
-        ctx = mp.get_context("spawn")
-        self._conn, child = ctx.Pipe(duplex=True)
-        self._proc = ctx.Process(target=_worker_main, args=(child,), name="exoassist-worker", daemon=True)
-        self._child = child
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._conn: Connection | None = None
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="exoassist-pipe")
         self._dead = False
 
     async def start(self) -> None:
-        self._proc.start()
-        self._child.close()
+        parent, child = socket.socketpair()
+        fd = child.fileno()
+        code = f"from exoassist.service.engine import worker_entry; worker_entry({fd})"
+        try:
+            self._proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=[fd], stdin=subprocess.DEVNULL,
+                                          close_fds=True)
+        finally:
+            child.close()
+        self._conn = Connection(parent.detach())
         await self.call([Cmd("ping")])
 
     def _roundtrip(self, cmds: list[Cmd]) -> list[Result]:
+        assert self._conn is not None and self._proc is not None
         try:
             self._conn.send(cmds)
             results: list[Result] = self._conn.recv()
             return results
         except (EOFError, OSError) as exc:
             self._dead = True
-            self._proc.join(timeout=1.0)
-            raise WorkerDied(f"worker process {self._proc.pid} ended (exit code {self._proc.exitcode}; "
+            try:
+                self._proc.wait(timeout=1.0)
+            except subprocess.TimeoutExpired:
+                pass
+            raise WorkerDied(f"worker process {self._proc.pid} ended (exit code {self._proc.returncode}; "
                              f"{exc or type(exc).__name__})") from None
 
     async def call(self, cmds: list[Cmd]) -> list[Result]:
-        if self._dead or not self._proc.is_alive():
+        if self._proc is None:
+            raise WorkerDied("worker process not started")
+        if self._dead or self._proc.poll() is not None:
             self._dead = True
-            raise WorkerDied(f"worker process {self._proc.pid} is not running (exit code {self._proc.exitcode})")
+            raise WorkerDied(f"worker process {self._proc.pid} is not running (exit code {self._proc.returncode})")
         return await asyncio.get_running_loop().run_in_executor(self._pool, self._roundtrip, cmds)
 
     async def close(self) -> None:
-        loop = asyncio.get_running_loop()
+        proc, conn = self._proc, self._conn
 
         def stop() -> None:
-            if self._proc.is_alive():
-                try:
-                    self._conn.send(None)
-                except OSError:
-                    pass
-                self._proc.join(timeout=3.0)
-            if self._proc.is_alive():
-                self._proc.terminate()
-                self._proc.join(timeout=2.0)
-            if self._proc.is_alive():
-                self._proc.kill()
-                self._proc.join(timeout=2.0)
-            self._conn.close()
+            if conn is not None:
+                with contextlib.suppress(OSError):
+                    conn.send(None)
+            if proc is not None:
+                for action in (None, proc.terminate, proc.kill):
+                    if action is not None:
+                        with contextlib.suppress(OSError):
+                            action()
+                    try:
+                        proc.wait(timeout=3.0)
+                        break
+                    except subprocess.TimeoutExpired:
+                        continue
+            if conn is not None:
+                conn.close()
 
-        await loop.run_in_executor(self._pool, stop)
+        await asyncio.get_running_loop().run_in_executor(self._pool, stop)
         self._pool.shutdown(wait=False)
 
     @property
     def pid(self) -> int:
-        return self._proc.pid or 0
+        return self._proc.pid if self._proc is not None else 0
+
+
+def worker_entry(fd: int) -> None:
+    """Entry point of a worker process started by :class:`ProcessWorker` (``fd``: its socket)."""
+    _worker_main(Connection(fd))
 
 
 def make_worker(kind: Literal["process", "thread"]) -> Worker:
