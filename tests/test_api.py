@@ -21,10 +21,10 @@ from typing import Any
 import numpy as np
 import pytest
 
+from _live_server import LiveServer, free_port, live
 from exoassist.control import controller_names
 from exoassist.service.schema import WIRE_MODELS, wire_json_schema
 from exoassist.sim.columns import COLUMNS
-from _live_server import LiveServer, free_port, live
 
 T = 0.005
 SETTINGS = ("controller", "trajectory", "omega", "alpha", "controller_params", "mismatch", "speed", "paused", "run")
