@@ -657,3 +657,50 @@ def test_drives_the_real_session_manager() -> None:
 
 async def _get(manager: Any, sid: str) -> Any:
     return manager.get(sid)
+
+
+# ---------------------------------------------------------------------------- a real browser
+
+CHROMIUM = "/usr/bin/chromium"
+
+
+@pytest.mark.skipif(not __import__("os").path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install chromium)")
+def test_in_headless_chromium(viewer_factory: Any) -> None:
+    """viser's own page in Chromium: typing alpha patches the session, a change made elsewhere
+    appears in the page; with a token the slider is disabled and what is typed anyway (viser
+    1.1.1 leaves a disabled slider's number box editable) is refused and put back."""
+    from playwright.sync_api import sync_playwright
+
+    sessions = FakeSessions()
+    open_view = viewer_factory(sessions)
+    locked_sessions = FakeSessions()
+    locked_view = viewer_factory(locked_sessions, token=TOKEN)
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM,
+                                    args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+        try:
+            page = browser.new_page(viewport={"width": 1200, "height": 800})
+
+            def alpha_box() -> Any:
+                label = page.locator("label", has_text="alpha").first
+                label.wait_for(timeout=30000)
+                return label.locator("xpath=ancestor::div[.//input[@type='text']][1]").locator("input[type=text]").first
+
+            page.goto(f"http://127.0.0.1:{open_view.port}/")
+            box = alpha_box()
+            assert box.input_value() == "0.5" and box.is_enabled()
+            box.fill("0.3")
+            box.press("Enter")
+            wait_until(lambda: sessions.patches == [(DEFAULT_SESSION, {"alpha": 0.3})], timeout=10)
+            sessions.patch(DEFAULT_SESSION, {"alpha": 0.8})
+            wait_until(lambda: box.input_value() == "0.8", timeout=10)
+            page.goto(f"http://127.0.0.1:{locked_view.port}/")
+            box = alpha_box()
+            assert page.locator("[role=slider][aria-valuenow='0.5']").first.get_attribute("aria-disabled") == "true"
+            box.fill("0.9")
+            box.press("Enter")
+            page.get_by_text("enter the control token first").first.wait_for(timeout=10000)
+            wait_until(lambda: box.input_value() == "0.5", timeout=10)
+            assert locked_sessions.patches == []
+        finally:
+            browser.close()
