@@ -704,3 +704,58 @@ def test_in_headless_chromium(viewer_factory: Any) -> None:
             assert locked_sessions.patches == []
         finally:
             browser.close()
+
+
+def test_hostile_gui_input_changes_nothing(viewer_factory: Any) -> None:
+    """Forged values for every input: NaN, infinities, huge numbers, wrong types, options that
+    are not offered, path-like names, unknown sessions.  Nothing is patched, the view keeps
+    running, and a valid change still goes through afterwards."""
+    sessions = FakeSessions()
+    v = viewer_factory(sessions)
+    c = WsClient(v.port)
+    try:
+        uuids = {k: c.gui_uuid(k) for k in ("alpha", "omega [rad/s]", "controller", "trajectory", "session")}
+        forged = [
+            ("alpha", float("nan")), ("alpha", float("inf")), ("alpha", -1e308), ("alpha", 1.5), ("alpha", "abc"),
+            ("alpha", [1, 2]), ("omega [rad/s]", 0.0), ("omega [rad/s]", 1e9), ("omega [rad/s]", float("-inf")),
+            ("controller", "../../etc/passwd"), ("controller", "evil"), ("controller", 3), ("controller", "x" * 5000),
+            ("trajectory", "IV"), ("trajectory", ""), ("session", "../default"), ("session", "nope"),
+        ]
+        for key, value in forged:
+            set_gui(c, uuids[key], value)
+        c.send(vm.GuiUpdateMessage(uuid=uuids["alpha"], updates={"disabled": False, "value": 0.4}))
+        c.send(vm.GuiUpdateMessage(uuid="not-a-uuid", updates={"value": 0.1}))
+        time.sleep(0.5)
+        # The one well-formed value above (alpha 0.4, sent with a forged extra prop) is the only
+        # change that may go through (viser's callbacks read the value late, so even it may be
+        # overtaken by the view's own put-back); nothing else is ever sent on.
+        assert [ch for _, ch in sessions.patches] in ([], [{"alpha": 0.4}])
+        assert {k: sessions.states[DEFAULT_SESSION][k] for k in ("controller", "trajectory", "omega")} == \
+            {"controller": "none", "trajectory": "I", "omega": 1.0}
+        assert v.client_sessions() == {next(iter(v.client_sessions())): DEFAULT_SESSION}
+        ticks = v.ticks
+        time.sleep(0.2)
+        assert v.ticks > ticks
+        set_gui(c, uuids["alpha"], 0.65)
+        wait_until(lambda: sessions.patches[-1:] == [(DEFAULT_SESSION, {"alpha": 0.65})])
+        assert sessions.states[DEFAULT_SESSION]["alpha"] == 0.65
+    finally:
+        c.close()
+
+
+def test_connect_disconnect_churn_leaves_nothing(viewer_factory: Any) -> None:
+    sessions = FakeSessions((DEFAULT_SESSION, "bob"))
+    v = viewer_factory(sessions)
+    for i in range(8):
+        c = WsClient(v.port)
+        if i % 2:
+            set_gui(c, c.gui_uuid("session"), "bob")
+            wait_until(lambda: "bob" in v.client_sessions().values())
+        else:
+            c.gui_uuid("alpha")
+        c.close()
+    wait_until(lambda: v.client_sessions() == {})
+    sessions.set_sample("bob", 1.0, -0.3, -0.1, 2.0, 1.0)
+    ticks = v.ticks
+    wait_until(lambda: v.ticks > ticks + 3)
+    assert len(v.server.get_clients()) == 0

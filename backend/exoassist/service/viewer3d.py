@@ -498,17 +498,28 @@ class Viewer3D:
         if key == "reset":
             self._call(v, key, lambda: self.source.reset(sid))
             return
+        # viser runs callbacks on a thread pool and they read the input's value when they run,
+        # which may already be a later value (or one this view put back): compare with the
+        # session as it is now and send only a real change.
+        state = self.source.snapshot({sid}).states.get(sid, {})
         if key == "pause":
-            state = self.source.snapshot({sid}).states.get(sid, {})
             changes: dict[str, Any] = {"paused": not bool(state.get("paused"))}
         else:
             value = target.value
+            if key in ("controller", "trajectory") and value not in tuple(target.options):
+                # A browser only offers the listed options; anything else was forged.
+                self._notify(v, "refused", f"{key}: {str(value)[:64]!r} is not one of the options; nothing changed")
+                self._refresh(v, forget=key)
+                return
             changes = {key: float(value) if key in ("alpha", "omega") else value}
         try:
             checked = SessionPatch.model_validate(changes).model_dump(exclude_none=True)
         except ValidationError as exc:
             err = exc.errors()[0]
             self._notify(v, "refused", f"{key}: {err.get('msg', 'invalid value')}; nothing changed")
+            self._refresh(v, forget=key)
+            return
+        if all(state.get(k) == val for k, val in checked.items()):
             self._refresh(v, forget=key)
             return
         self._call(v, key, lambda: self.source.patch(sid, checked))
