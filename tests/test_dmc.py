@@ -301,3 +301,21 @@ def test_compiled_and_casadi_evaluation_agree(monkeypatch: pytest.MonkeyPatch) -
         out[flag + "c"] = c.stats()["compiled"]
     assert out["1c"] == 0.0
     assert out["1"] == pytest.approx(out["0"], abs=1e-7)
+
+
+def test_controller_free_response_equals_eq_23() -> None:
+    """The controller's F (by recursion) equals Y_u + D|k dY_d built from the explicit matrices."""
+    o = recorded_observations({}, "III", 0.6)[-1]
+    c = make_controller("dmc", {})
+    c.setup(ControlContext(P, T))
+    m = c.qp_matrices(o)  # type: ignore[attr-defined]
+    times = o.t + T * np.arange(0, 21)
+    phi, dphi, _, F_sr = o.preview.sample(times)
+    d = np.array([float(eq.disturbance_force(P, a, b)) for a, b in zip(phi, dphi, strict=True)])
+    d[0] = float(eq.disturbance_force(P, o.phi, o.dphi))
+    G, D, Y_u, dY_d, F, _ = (np.asarray(v) for v in build_dmc_matrices(P, T, 20, 5, 0.005)(
+        np.array([o.y_m, o.dy_m]), o.F_m_prev, d, o.F_s))
+    assert m["F"].ravel() == pytest.approx((Y_u + D @ dY_d).ravel(), rel=1e-9, abs=1e-9)
+    assert F.ravel() == pytest.approx((Y_u + D @ dY_d).ravel(), rel=1e-12)
+    assert m["G"] == pytest.approx(G, rel=1e-12)
+    assert m["r"].ravel() == pytest.approx(F_sr[1:], rel=1e-12)  # Eq. (13) of the planned motion

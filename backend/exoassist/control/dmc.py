@@ -137,24 +137,32 @@ def _model(p: Any, eps: Any) -> tuple[Any, Any, Any, Any, Any]:
     return x, u, d, f, F_s
 
 
-@cache
-def dmc_matrices_function(n_p: int, n_u: int, squarings: int) -> ca.Function:
-    """The DMC quantities at one sample: (x, u_prev, F_sd, F_s_meas, p, T, eps) -> (G, D, Y_u, dY_d, F, F_s_model).
+@dataclass(frozen=True)
+class _Linearised:
+    """The model linearised at (x, u, d) and discretised over T (symbolic in x, u, d, p, T, eps).
 
-    Inputs: x = (y_m [m], y_m' [m/s]) measured, u_prev = F_m(k-1) [N], F_sd(k..k+n_p) [N] (n_p + 1),
-    F_s_meas = measured F_s(k) [N], p the parameter vector (PARAM_NAMES order), T [s], eps [m/s].
-    Outputs: G (n_p x n_u, Eq. 18), D (n_p x n_p), Y_u (n_p), dY_d (n_p), F = Y_u + D dY_d (Eq. 23),
-    and the model's own F_s(k); the prediction of Eq. (22) is F_s_hat(k+1..k+n_p) = G dF_m + F.
+    One step of the deviation z = x - x_k: z+ = Phi z + Gu du + (Gd - Gs) dd_j + Gs dd_{j+1} + G1,
+    with du = F_m - F_m(k-1), dd_j = F_sd(k+j) - F_sd(k); output F_s = h + C z + Dh dd.
     """
-    ps = eq.SymbolicParameters.sym("p")
-    T = ca.SX.sym("T")
-    eps = ca.SX.sym("eps")
+
+    x: Any
+    u: Any
+    d: Any
+    h: Any
+    Phi: Any
+    Gu: Any
+    Gd: Any
+    Gs: Any
+    G1: Any
+    C: Any
+    Dh: Any
+
+
+def _linearise(ps: Any, T: Any, eps: Any, squarings: int) -> _Linearised:
     x, u, d, f, h = _model(ps, eps)
     A = ca.jacobian(f, x)
     B = ca.jacobian(f, u)
     E = ca.jacobian(f, d)
-    C = ca.jacobian(h, x)
-    Dh = ca.jacobian(h, d)  # direct feed-through of F_sd into F_s (= 1)
     # Augmented state w = [z (2); du; dd; slope; 1] with z = x - x_k, dd = F_sd - F_sd(k):
     # z' = A z + B du + E dd + f0, dd' = slope (first-order hold), the rest constant.
     M = ca.SX.zeros(6, 6)
@@ -164,38 +172,59 @@ def dmc_matrices_function(n_p: int, n_u: int, squarings: int) -> ca.Function:
     M[0:2, 5] = f
     M[3, 4] = 1.0
     Phi_aug = _expm(M * T, squarings)
-    Phi = Phi_aug[0:2, 0:2]
-    Gu = Phi_aug[0:2, 2]
-    Gd = Phi_aug[0:2, 3]
-    Gs = Phi_aug[0:2, 4] / T  # multiplies (dd_{j+1} - dd_j)
-    G1 = Phi_aug[0:2, 5]
-    # One step: z+ = Phi z + Gu du + (Gd - Gs) dd_j + Gs dd_{j+1} + G1
+    return _Linearised(
+        x, u, d, h, Phi=Phi_aug[0:2, 0:2], Gu=Phi_aug[0:2, 2], Gd=Phi_aug[0:2, 3],
+        Gs=Phi_aug[0:2, 4] / T,  # multiplies (dd_{j+1} - dd_j)
+        G1=Phi_aug[0:2, 5], C=ca.jacobian(h, x), Dh=ca.jacobian(h, d),  # Dh: F_sd's direct feed-through (= 1)
+    )
 
-    # Step responses from z_0 = 0: to F_m (g_i), to F_sd (q_i), and the free drift.
+
+def _step_responses(lin: _Linearised, n_p: int) -> tuple[list[Any], list[Any], list[Any]]:
+    """g_i (to a unit step of F_m), q_i (to a unit step of F_sd) and the free drift C z_i, i = 1..n_p."""
     z_u = ca.SX.zeros(2, 1)
     z_d = ca.SX.zeros(2, 1)
     z_f = ca.SX.zeros(2, 1)
     g, q, free = [], [], []
     for i in range(1, n_p + 1):
-        z_u = ca.mtimes(Phi, z_u) + Gu
-        z_d = ca.mtimes(Phi, z_d) + (Gs if i == 1 else Gd)  # unit step of F_sd: dd_0 = 0, dd_j = 1 (j >= 1)
-        z_f = ca.mtimes(Phi, z_f) + G1
-        g.append(ca.mtimes(C, z_u))
-        q.append(ca.mtimes(C, z_d) + Dh)
-        free.append(ca.mtimes(C, z_f))
-    G = ca.SX.zeros(n_p, n_u)
-    Dm = ca.SX.zeros(n_p, n_p)
-    for i in range(n_p):
-        for j in range(min(i + 1, n_u)):
-            G[i, j] = g[i - j]
-        for j in range(i + 1):
-            Dm[i, j] = q[i - j]
+        z_u = ca.mtimes(lin.Phi, z_u) + lin.Gu
+        z_d = ca.mtimes(lin.Phi, z_d) + (lin.Gs if i == 1 else lin.Gd)  # dd_0 = 0, dd_j = 1 (j >= 1)
+        z_f = ca.mtimes(lin.Phi, z_f) + lin.G1
+        g.append(ca.mtimes(lin.C, z_u))
+        q.append(ca.mtimes(lin.C, z_d) + lin.Dh)
+        free.append(ca.mtimes(lin.C, z_f))
+    return g, q, free
 
+
+def _toeplitz(coef: list[Any], rows: int, cols: int) -> Any:
+    """The lower-triangular Toeplitz matrix M[i, j] = coef[i - j] (i >= j) of Eq. (18)."""
+    M = ca.SX.zeros(rows, cols)
+    for i in range(rows):
+        for j in range(min(i + 1, cols)):
+            M[i, j] = coef[i - j]
+    return M
+
+
+@cache
+def dmc_matrices_function(n_p: int, n_u: int, squarings: int) -> ca.Function:
+    """The DMC quantities at one sample: (x, u_prev, F_sd, F_s_meas, p, T, eps) -> (G, D, Y_u, dY_d, F, F_s_model).
+
+    Inputs: x = (y_m [m], y_m' [m/s]) measured, u_prev = F_m(k-1) [N], F_sd(k..k+n_p) [N] (n_p + 1),
+    F_s_meas = measured F_s(k) [N], p the parameter vector (PARAM_NAMES order), T [s], eps [m/s].
+    Outputs: G (n_p x n_u, Eq. 18), D (n_p x n_p), Y_u (n_p), dY_d (n_p), F = Y_u + D dY_d (Eq. 23),
+    and the model's own F_s(k); the prediction of Eq. (22) is F_s_hat(k+1..k+n_p) = G dF_m + F.
+    (The controller computes the same F by a recursion, without forming D; see :func:`qp_data_function`.)
+    """
+    ps = eq.SymbolicParameters.sym("p")
+    T, eps = ca.SX.sym("T"), ca.SX.sym("eps")
+    lin = _linearise(ps, T, eps, squarings)
+    g, q, free = _step_responses(lin, n_p)
+    G, Dm = _toeplitz(g, n_p, n_u), _toeplitz(q, n_p, n_p)
     d_all = ca.SX.sym("F_sd", n_p + 1)
     F_s_meas = ca.SX.sym("F_s_meas")
     x_k = ca.SX.sym("x", 2)
     u_prev = ca.SX.sym("u_prev")
-    G, Dm, free_v, h_k = ca.substitute([G, Dm, ca.vertcat(*free), h], [x, u, d], [x_k, u_prev, d_all[0]])
+    G, Dm, free_v, h_k = ca.substitute([G, Dm, ca.vertcat(*free), lin.h], [lin.x, lin.u, lin.d],
+                                       [x_k, u_prev, d_all[0]])
     Y_u = F_s_meas + free_v  # = h_k + C z_free + (F_s_meas - h_k): the DMC output correction
     dY_d = d_all[1:] - d_all[:-1]
     F = Y_u + ca.mtimes(Dm, dY_d)
@@ -203,6 +232,17 @@ def dmc_matrices_function(n_p: int, n_u: int, squarings: int) -> ca.Function:
         "dmc_matrices", [x_k, u_prev, d_all, F_s_meas, ps.vec, T, eps], [G, Dm, Y_u, dY_d, F, h_k],
         ["x", "u_prev", "F_sd", "F_s_meas", "p", "T", "eps"], ["G", "D", "Y_u", "dY_d", "F", "F_s_model"],
     )
+
+
+def _free_and_disturbed(lin: _Linearised, d_all: Any, F_s_meas: Any, n_p: int) -> Any:
+    """F = Y_u + D|k dY_d of Eq. (23), by running the discretised model (O(n_p), no D matrix)."""
+    z = ca.SX.zeros(2, 1)
+    dd = d_all - d_all[0]
+    out = []
+    for j in range(n_p):
+        z = ca.mtimes(lin.Phi, z) + (lin.Gd - lin.Gs) * dd[j] + lin.Gs * dd[j + 1] + lin.G1
+        out.append(F_s_meas + ca.mtimes(lin.C, z) + lin.Dh * dd[j + 1])
+    return ca.vertcat(*out)
 
 
 def build_dmc_matrices(params: Parameters, T: float, n_p: int, n_u: int, eps: float) -> ca.Function:
@@ -229,7 +269,6 @@ def qp_data_function(n_p: int, n_u: int, squarings: int, preview: str) -> ca.Fun
     Outputs: H (n_u x n_u), g (n_u), lba, uba (n_u) of min 1/2 dU'H dU + g'dU, lba <= L dU <= uba;
     F (n_p), G (n_p x n_u), r = F_sr(k+1..k+n_p) (n_p).
     """
-    mats = dmc_matrices_function(n_p, n_u, squarings)
     ps = eq.SymbolicParameters.sym("p")
     x_k, u_prev, F_s_meas = ca.SX.sym("x", 2), ca.SX.sym("u_prev"), ca.SX.sym("F_s_meas")
     phi0, dphi0, ddphi0, alpha = (ca.SX.sym(n) for n in ("phi0", "dphi0", "ddphi0", "alpha"))
@@ -250,7 +289,11 @@ def qp_data_function(n_p: int, n_u: int, squarings: int, preview: str) -> ca.Fun
     r = ca.vertcat(*[eq.reference_force(ps, alpha, phi[i], dphi[i], ddphi[i]) for i in range(n_p)])
     d_all = ca.vertcat(eq.disturbance_force(ps, phi0, dphi0),
                        *[eq.disturbance_force(ps, phi[i], dphi[i]) for i in range(n_p)])
-    G, _, _, _, F, _ = mats(x_k, u_prev, d_all, F_s_meas, ps.vec, T, eps)
+    lin = _linearise(ps, T, eps, squarings)
+    g, _, _ = _step_responses(lin, n_p)
+    G = _toeplitz(g, n_p, n_u)
+    F = _free_and_disturbed(lin, d_all, F_s_meas, n_p)
+    G, F = ca.substitute([G, F], [lin.x, lin.u, lin.d], [x_k, u_prev, d_all[0]])
     delta, lam = w[0], w[1]
     H = 2.0 * (delta * ca.mtimes(G.T, G) + lam * ca.SX.eye(n_u))
     grad = 2.0 * delta * ca.mtimes(G.T, F - r)
