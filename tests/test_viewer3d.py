@@ -514,9 +514,13 @@ def test_without_token_controls_are_read_only(viewer_factory: Any) -> None:
 
 
 def test_token_from_the_page_cookie(viewer_factory: Any) -> None:
+    """The page hands the token over in a cookie (same host, other port), percent-encoded."""
+    from urllib.parse import quote
+
+    token = "t0k;en =%/é"
     sessions = FakeSessions()
-    v = viewer_factory(sessions, token=TOKEN)
-    good = WsClient(v.port, headers={"Cookie": f"theme=dark; exoassist_token={TOKEN}"})
+    v = viewer_factory(sessions, token=token)
+    good = WsClient(v.port, headers={"Cookie": f"theme=dark; exoassist_token={quote(token, safe='')}"})
     bad = WsClient(v.port, headers={"Cookie": "exoassist_token=nope"})
     try:
         _, m = good.wait_for(lambda m: m.get("type") == "GuiSliderMessage" and m["props"]["label"] == "alpha")
@@ -529,6 +533,20 @@ def test_token_from_the_page_cookie(viewer_factory: Any) -> None:
     finally:
         good.close()
         bad.close()
+
+
+def test_session_from_the_page_cookie(viewer_factory: Any) -> None:
+    sessions = FakeSessions((DEFAULT_SESSION, "carol"))
+    v = viewer_factory(sessions)
+    c = WsClient(v.port, headers={"Cookie": "exoassist_session=carol"})
+    d = WsClient(v.port, headers={"Cookie": "exoassist_session=nobody"})
+    try:
+        c.gui_uuid("alpha")
+        d.gui_uuid("alpha")
+        wait_until(lambda: sorted(v.client_sessions().values()) == ["carol", DEFAULT_SESSION])
+    finally:
+        c.close()
+        d.close()
 
 
 def test_foreign_origin_is_closed(viewer_factory: Any) -> None:

@@ -23,7 +23,9 @@ Who may change anything
     * taken from the page: an ``exoassist_token`` cookie sent with the viser websocket
       handshake.  Cookies are scoped by host, not port, so the page on ``--port`` can hand the
       token to the viewer on ``--viser-port`` by setting
-      ``document.cookie = "exoassist_token=<token>; path=/; SameSite=Strict"``.
+      ``document.cookie = "exoassist_token=" + encodeURIComponent(token) + "; path=/; SameSite=Strict"``
+      before it loads (or reloads) the iframe, and ``exoassist_session=<id>`` likewise to open
+      the view on that session.
 
     Tokens are compared in constant time (:func:`hmac.compare_digest`); after a wrong token the
     client must wait :data:`RETRY_DELAY` seconds before the next one is even compared.  A
@@ -45,7 +47,7 @@ from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from http.cookies import SimpleCookie
 from typing import Any, Protocol, runtime_checkable
-from urllib.parse import urlsplit
+from urllib.parse import unquote, urlsplit
 
 import viser
 from pydantic import ValidationError
@@ -326,8 +328,11 @@ class Viewer3D:
             _close_client(self.server, client.client_id, "foreign origin")
             return
         cookies = _cookies(headers)
-        authorized = self.token is None or token_matches(cookies.get(TOKEN_COOKIE), self.token)
-        wanted = cookies.get(SESSION_COOKIE, DEFAULT_SESSION)
+        given = cookies.get(TOKEN_COOKIE)
+        # The page may percent-encode the value (encodeURIComponent); either form counts.
+        authorized = self.token is None or token_matches(given, self.token) or (
+            given is not None and token_matches(unquote(given), self.token))
+        wanted = unquote(cookies.get(SESSION_COOKIE, DEFAULT_SESSION))
         snap = self.source.snapshot({DEFAULT_SESSION, wanted})
         view = _ClientView(client, DEFAULT_SESSION, authorized)
         with self._lock:
