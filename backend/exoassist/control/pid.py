@@ -15,6 +15,11 @@ There is no feed-forward term (the paper's PID has none).
 the output is saturated.  ``anti_windup = True`` is *conditional integration* (clamping): the
 integral update of step k is skipped when the unsaturated output lies beyond a limit and e_k
 would push it further beyond that limit; otherwise it integrates as usual.
+
+Default gains (kp 20, ki 300 1/s, kd 0.05 s, tau_d 10 ms) come from a coarse grid on the shipped
+plant (Traj.I and Traj.III, alpha 0.5, 5 ms, 6 s runs): they track (rms error ~0.4 N on Traj.I,
+~1.5 N on Traj.III) without saturating.  Larger integral gains (ki >= 500 1/s at kp 20) make the
+loop oscillate into saturation.  ``exoassist tune`` refines them by ISE.
 """
 
 from __future__ import annotations
