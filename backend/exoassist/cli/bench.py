@@ -27,13 +27,13 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
 from ..control.base import ControlContext, Controller, ControllerConfig, Observation, make_controller
 from ..model.params import default_parameters
-from ..model.trajectory import traj_III
+from ..model.trajectory import Trajectory, traj_III
 from ..sim.simulation import Simulation, SimulationConfig
 from .main import CliError
 
@@ -75,7 +75,7 @@ class Timed(Controller):
 
 
 def _sim(controller: Controller) -> Simulation:
-    sim = Simulation(SimulationConfig(default_parameters(), traj_III(), alpha=0.5), controller)
+    sim = Simulation(SimulationConfig(default_parameters(), cast(Trajectory, traj_III()), alpha=0.5), controller)
     sim.setup(check_duration=60.0)
     return sim
 
@@ -120,7 +120,7 @@ def closed_loop_step(controller: str, config: dict[str, Any], seconds: float, wa
 def long_run(controller: str, config: dict[str, Any], seconds: float) -> dict[str, float]:
     """Wall seconds of building and running ``seconds`` of Traj.III (warm compile cache)."""
     t0 = time.perf_counter()
-    sim = Simulation(SimulationConfig(default_parameters(), traj_III(), alpha=0.5), make_controller(controller, config))
+    sim = Simulation(SimulationConfig(default_parameters(), cast(Trajectory, traj_III()), alpha=0.5), make_controller(controller, config))
     sim.setup(check_duration=seconds)
     t1 = time.perf_counter()
     sim.run(seconds)
@@ -135,7 +135,7 @@ from exoassist.control.base import make_controller
 from exoassist.model.params import default_parameters
 from exoassist.model.trajectory import traj_III
 from exoassist.sim.simulation import Simulation, SimulationConfig
-sim = Simulation(SimulationConfig(default_parameters(), traj_III(), alpha=0.5), make_controller("nmpc", CONFIG))
+sim = Simulation(SimulationConfig(default_parameters(), cast(Trajectory, traj_III()), alpha=0.5), make_controller("nmpc", CONFIG))
 sim.setup(check_duration=1.0)
 sim.run(0.1)
 print(json.dumps({"fresh_setup_s": time.perf_counter() - t0, "compiled": sim.controller.stats().get("compiled")}))
