@@ -33,7 +33,10 @@ export function errorMessage(status: number, body: unknown): string {
   return `HTTP ${status}`;
 }
 
-async function send(method: string, path: string, body?: unknown, retried = false): Promise<unknown> {
+/** How many times one refused change asks for the token before giving up. */
+const TOKEN_TRIES = 3;
+
+async function send(method: string, path: string, body?: unknown, attempt = 0): Promise<unknown> {
   const headers: Record<string, string> = { Accept: "application/json" };
   if (body !== undefined) headers["Content-Type"] = "application/json";
   const token = getToken();
@@ -44,12 +47,13 @@ async function send(method: string, path: string, body?: unknown, retried = fals
     body: body === undefined ? undefined : JSON.stringify(body),
     cache: "no-store",
   });
-  if (res.status === 401 && method !== "GET" && !retried) {
+  if (res.status === 401 && method !== "GET") {
+    if (attempt >= TOKEN_TRIES) throw new ApiError(401, "the control token was refused");
     const entered = await askToken(
       token ? "The token was refused. Enter the control token:" : "Changing this session needs the control token.",
     );
-    if (entered !== null) return send(method, path, body, true);
-    throw new ApiError(401, "read-only: no control token");
+    if (entered !== null) return send(method, path, body, attempt + 1);
+    throw new ApiError(401, "read-only: changes need the control token");
   }
   const text = await res.text();
   let parsed: unknown = null;

@@ -7,7 +7,7 @@
  * once, except to a control the user is touching right now (pointer down, or an edit not yet
  * answered); that one catches up as soon as the user lets go.
  */
-import type { ControllerField, ControllerInfo, SessionPatch, SessionState } from "./generated/wire";
+import type { ControllerField, ControllerInfo, SessionCreate, SessionPatch, SessionState } from "./generated/wire";
 
 type Field = "controller" | "alpha" | "trajectory" | "omega" | "speed" | "paused" | "controller_params";
 
@@ -91,7 +91,8 @@ export class Controls {
     });
     e.controller.addEventListener("change", () => {
       this.touch("controller");
-      this.queue({ controller: e.controller.value }, true);
+      // The options come from GET /api/controllers; the server checks the name again.
+      this.queue({ controller: e.controller.value as SessionCreate["controller"] }, true);
     });
     e.trajectory.addEventListener("change", () => {
       this.touch("trajectory");
@@ -125,13 +126,14 @@ export class Controls {
   }
 
   /** The settings shown, as a SessionCreate-like body (for "New session"). */
-  current(): { controller: string; trajectory: "I" | "II" | "III"; alpha: number; omega: number; speed: number } {
+  current(): SessionCreate {
     const e = this.el;
+    const trajectory = e.trajectory.value as SessionCreate["trajectory"];
     return {
-      controller: e.controller.value,
-      trajectory: e.trajectory.value as "I" | "II" | "III",
+      controller: e.controller.value as SessionCreate["controller"],
+      trajectory,
       alpha: Number(e.alpha.value),
-      omega: Number(e.omegaNum.value || e.omega.value),
+      ...(trajectory === "I" ? { omega: Number(e.omegaNum.value || e.omega.value) } : {}),
       speed: speedFromSlider(Number(e.speed.value)),
     };
   }
@@ -261,23 +263,29 @@ export class Controls {
     const body = this.outbox;
     this.outbox = {};
     if (Object.keys(body).length === 0) return;
-    this.lastSend = performance.now();
+    const sentAt = performance.now();
+    this.lastSend = sentAt;
     this.inflight++;
-    this.actions
-      .patch(body)
-      .then((s) => {
+    // The server's answer is the truth for what we sent, unless the user changed it again since.
+    const settle = (): void => {
+      this.inflight--;
+      for (const k of Object.keys(body) as Field[]) {
+        if ((this.editedAt.get(k) ?? 0) <= sentAt && !this.pressed.has(k)) this.editedAt.delete(k);
+      }
+    };
+    this.actions.patch(body).then(
+      (s) => {
+        settle();
         if (s) this.apply(s);
-      })
-      .catch((x: unknown) => {
+        else if (this.state) this.apply(this.state);
+      },
+      (x: unknown) => {
+        settle();
         this.actions.fail(x instanceof Error ? x.message : String(x));
         // Refused: show the server's settings again.
-        for (const k of Object.keys(body)) this.editedAt.delete(k as Field);
         if (this.state) this.apply(this.state);
-      })
-      .finally(() => {
-        this.inflight--;
-        this.scheduleCatchUp();
-      });
+      },
+    );
   }
 
   /** Inputs for the current controller's Config fields (from GET /api/controllers). */

@@ -312,10 +312,8 @@ class Dashboard {
   }
 
   private async createSession(): Promise<void> {
-    const c = this.controls.current();
     try {
-      const body = { ...c, ...(c.trajectory === "I" ? {} : { omega: undefined }) };
-      const created = await api.create(body);
+      const created = await api.create(this.controls.current());
       await this.refreshSessions();
       this.switchTo(created.id);
       this.flash(`Created session ${created.id}`, "info");

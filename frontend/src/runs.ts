@@ -140,7 +140,7 @@ export class RunsPanel {
       void this.draw();
     });
     new ResizeObserver(() => {
-      if (this.plot) this.plot.setSize({ width: this.width(), height: 260 });
+      if (this.plot) this.plot.setSize({ width: this.width(), height: 290 });
     }).observe(this.chartEl);
   }
 
@@ -283,7 +283,7 @@ export class RunsPanel {
     this.plot = new uPlot(
       {
         width: this.width(),
-        height: 260,
+        height: 290,
         scales: { x: { time: false } },
         cursor: { drag: { x: true, y: false } },
         axes: [

@@ -114,7 +114,7 @@ export interface PatchMessage {
  * via the `definition` "SessionPatch".
  */
 export interface SessionPatch {
-  controller?: string | null;
+  controller?: ("dmc" | "nmpc" | "none" | "pid") | null;
   trajectory?: ("I" | "II" | "III") | null;
   alpha?: number | null;
   omega?: number | null;
@@ -221,7 +221,7 @@ export interface SessionCreate {
   /**
    * a registered controller (GET /api/controllers)
    */
-  controller: string;
+  controller: "dmc" | "nmpc" | "none" | "pid";
   trajectory: "I" | "II" | "III";
   /**
    * assistance coefficient alpha [-]
