@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -235,3 +236,14 @@ def test_no_compiler_falls_back_to_casadi(monkeypatch: pytest.MonkeyPatch) -> No
     for F_m in (100.0, -300.0, 5.0):
         a, b = plant.make_step(F_m, phi, phi), plant2.make_step(F_m, phi, phi)
         assert a.y_m == pytest.approx(b.y_m, rel=1e-14) and a.dy_m == pytest.approx(b.dy_m, rel=1e-14, abs=1e-16)
+
+
+def test_unwritable_cache_falls_back_to_a_temp_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv("EXOASSIST_CACHE", str(blocker / "cache"))
+    x = ca.SX.sym("x")
+    f = compile_function(ca.Function("unwritable_cache_test", [x], [x * 3.0 + 1.0]))
+    assert f.compiled and f.info.library is not None
+    assert not str(f.info.library).startswith(str(blocker))
+    assert f(2.0)[0] == 7.0

@@ -94,8 +94,27 @@ def _dense(f: ca.Function) -> ca.Function:
     return ca.Function(f.name(), ins, [ca.densify(o) for o in outs], f.name_in(), f.name_out())
 
 
+def _writable_cache_dir() -> Path:
+    """:func:`cache_dir`, or a per-user directory under the system temp dir when that is not writable."""
+    d = cache_dir()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        if os.access(d, os.W_OK):
+            return d
+    except OSError:
+        pass
+    alt = Path(tempfile.gettempdir()) / f"exoassist-cache-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
+    alt.mkdir(parents=True, exist_ok=True)
+    log.warning("compile cache %s is not writable; using %s", d, alt)
+    return alt
+
+
 def _build_library(f: ca.Function, cc: str) -> tuple[Path, float]:
-    """Generate C for ``f``, compile it unless cached; return (library path, compile seconds)."""
+    """Generate C for ``f``, compile it unless cached; return (library path, compile seconds).
+
+    Concurrent builders of the same library (e.g. parallel tuning workers) serialise on a lock
+    file, so it is compiled once; the result is renamed into place atomically.
+    """
     import time
 
     with tempfile.TemporaryDirectory(prefix="exoassist-cg-") as tmp:
@@ -106,22 +125,50 @@ def _build_library(f: ca.Function, cc: str) -> tuple[Path, float]:
         src = Path(tmp, cname).read_bytes()
         cmd = [cc, *CFLAGS]
         key = hashlib.sha256(src + repr(cmd).encode() + str(getattr(ca, "__version__", "?")).encode()).hexdigest()[:20]
-        out_dir = cache_dir()
-        lib = out_dir / f"{f.name()}-{key}.so"
+        lib = cache_dir() / f"{f.name()}-{key}.so"
         if lib.exists():
             return lib, 0.0
-        out_dir.mkdir(parents=True, exist_ok=True)
-        fd, tmp_lib = tempfile.mkstemp(prefix=f".{f.name()}-", suffix=".so", dir=out_dir)
-        os.close(fd)
-        t0 = time.perf_counter()
-        proc = subprocess.run([*cmd, "-o", tmp_lib, str(Path(tmp, cname)), "-lm"], capture_output=True, text=True)
-        seconds = time.perf_counter() - t0
-        if proc.returncode != 0:
-            Path(tmp_lib).unlink(missing_ok=True)
-            raise CompileError(f"{cc} failed on generated {cname}: {proc.stderr.strip()[:2000]}")
-        os.replace(tmp_lib, lib)  # atomic: concurrent builders of the same key write identical files
+        out_dir = _writable_cache_dir()
+        lib = out_dir / lib.name
+        with _file_lock(out_dir / f".{lib.name}.lock"):
+            if lib.exists():  # built by another process while we waited
+                return lib, 0.0
+            fd, tmp_lib = tempfile.mkstemp(prefix=f".{f.name()}-", suffix=".so", dir=out_dir)
+            os.close(fd)
+            t0 = time.perf_counter()
+            proc = subprocess.run([*cmd, "-o", tmp_lib, str(Path(tmp, cname)), "-lm"], capture_output=True, text=True)
+            seconds = time.perf_counter() - t0
+            if proc.returncode != 0:
+                Path(tmp_lib).unlink(missing_ok=True)
+                raise CompileError(f"{cc} failed on generated {cname}: {proc.stderr.strip()[:2000]}")
+            os.replace(tmp_lib, lib)
         log.info("compiled %s in %.1f s -> %s", f.name(), seconds, lib)
         return lib, seconds
+
+
+class _file_lock:
+    """An exclusive advisory lock on ``path`` (fcntl; a no-op where fcntl is missing)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.fd: int | None = None
+
+    def __enter__(self) -> _file_lock:
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX
+            return self
+        self.fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
+        fcntl.flock(self.fd, fcntl.LOCK_EX)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.fd is not None:
+            import fcntl
+
+            fcntl.flock(self.fd, fcntl.LOCK_UN)
+            os.close(self.fd)
+            self.fd = None
 
 
 def _load(lib: Path) -> ctypes.CDLL:
