@@ -243,3 +243,18 @@ def test_two_trajectories_in_turn_reuse_the_controller() -> None:
         sim = Simulation(SimulationConfig(P, traj, alpha=0.5), ctrl)
         sim.setup(check_duration=1.5)
         assert rms_after_1s(sim.run(1.5)) < 0.2
+
+
+@pytest.mark.parametrize("bad", [{"y_m": float("nan")}, {"y_m": 1e200}, {"F_m_prev": float("inf")}])
+def test_non_finite_input_is_a_solver_failure_not_a_command(bad: dict[str, float]) -> None:
+    obs, _ = state_after(0.5)
+    c = fresh({})
+    c.solve(obs)  # a good plan first
+    plan = c.remaining_plan()
+    assert plan is not None
+    broken = dataclasses.replace(obs, k=obs.k + 1, **bad)
+    with pytest.raises(SolverError):
+        c.solve(broken)
+    F = c.make_step(broken)
+    assert F == plan[0]  # the shifted previous plan
+    assert c.stats()["solver_failures"] == 1

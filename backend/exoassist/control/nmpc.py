@@ -271,7 +271,9 @@ class NmpcController(Controller):
                 self._in_la[:] = out["lam_a_sol"]
         F_m = float(out["F_m"][0])
         viol = float(out["viol"][0])
-        if not (math.isfinite(F_m) and viol <= VIOLATION_TOL and math.isfinite(float(out["cost"][0]))):
+        # (F_m is clipped with fmin/fmax, which map NaN to a bound: check the raw solution and the cost too)
+        finite = math.isfinite(F_m) and math.isfinite(float(out["W_sol"][0])) and math.isfinite(float(out["cost"][0]))
+        if not (finite and viol <= VIOLATION_TOL):
             raise SolverError(f"NMPC QP failed (F_m={F_m}, constraint violation {viol:.3g})")
         self._in_W[:] = out["W_shift"]
         self._in_lx[:] = out["lam_x_shift"]
