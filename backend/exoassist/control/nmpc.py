@@ -125,6 +125,8 @@ class NmpcController(Controller):
         self.eps_used = stable_eps(lay, pe, float(cfg.eps))
         self.layout = lay
         self._offsets = lay.stage_offsets()
+        self._preview_seen = None  # new buffers below: bind the preview afresh
+        self._sampler = None
         p = param_vector(pe)
         self._weights = np.array([cfg.delta, cfg.lam, self.eps_used])
         if cfg.solver == "rti":
