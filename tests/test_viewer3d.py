@@ -663,6 +663,17 @@ def test_drives_the_real_session_manager() -> None:
         when, value = gui_value_after(client, alpha, t0)
         assert value == pytest.approx(0.75)
         assert when - t0 < 0.1, when - t0
+        # exoassist serve stops the view on the manager's own loop: that must not wait for the loop.
+        client.close()
+        client = None
+
+        async def stop_on_loop() -> float:
+            t = time.monotonic()
+            assert viewer is not None
+            viewer.stop()
+            return time.monotonic() - t
+
+        assert on_loop(stop_on_loop()) < 2.0
     finally:
         if client is not None:
             client.close()
@@ -777,3 +788,44 @@ def test_connect_disconnect_churn_leaves_nothing(viewer_factory: Any) -> None:
     ticks = v.ticks
     wait_until(lambda: v.ticks > ticks + 3)
     assert len(v.server.get_clients()) == 0
+
+
+def test_manager_source_gives_up_when_closed() -> None:
+    """A hop to a blocked manager loop ends as soon as the view stops (not after the timeout)."""
+    import asyncio
+
+    from exoassist.service.viewer3d import ManagerSource
+
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, daemon=True)
+    thread.start()
+    try:
+        class Manager:
+            pass
+
+        m = Manager()
+        m.loop = loop  # type: ignore[attr-defined]
+        source = ManagerSource(m, params=PARAMS, timeout=30.0)
+        loop.call_soon_threadsafe(time.sleep, 1.0)  # the loop is busy for 1 s
+        errors: list[BaseException] = []
+
+        def hop() -> None:
+            try:
+                source.snapshot({DEFAULT_SESSION})
+            except BaseException as exc:
+                errors.append(exc)
+
+        t = threading.Thread(target=hop)
+        t.start()
+        time.sleep(0.2)
+        t0 = time.monotonic()
+        source.close()
+        t.join(timeout=5)
+        assert time.monotonic() - t0 < 0.5
+        assert len(errors) == 1 and isinstance(errors[0], ValueError) and "stopping" in str(errors[0])
+        with pytest.raises(ValueError, match="stopping"):
+            source.patch(DEFAULT_SESSION, {"alpha": 0.1})
+        time.sleep(1.0)  # let the loop finish its busy second and drop the cancelled hop
+    finally:
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(timeout=5)

@@ -244,6 +244,9 @@ class Viewer3D:
         if self._stop.is_set():
             return
         self._stop.set()
+        close = getattr(self.source, "close", None)
+        if callable(close):
+            close()  # stop waiting for the sessions: stop() may run on the manager's own loop
         self._thread.join(timeout=5.0)
         self.server.stop()
 
@@ -591,27 +594,38 @@ class ManagerSource:
         self.ids_period = ids_period
         self._ids: tuple[str, ...] = ()
         self._ids_at = -math.inf
+        self._closed = threading.Event()
 
-    def _run(self, coro: Any) -> Any:
+    def close(self) -> None:
+        """Give up any wait for the manager (the viewer is stopping)."""
+        self._closed.set()
+
+    def _run(self, make: Callable[[], Any]) -> Any:
+        """Run the coroutine ``make()`` on the manager's loop and wait for its result."""
         import asyncio
 
+        if self._closed.is_set():
+            raise ValueError("the 3D view is stopping")
         loop = self.manager.loop
         if loop is None:
-            coro.close()
             raise ValueError("the session manager is not running")
         try:
             running = asyncio.get_running_loop()
         except RuntimeError:
             running = None
         if running is loop:
-            coro.close()
             raise RuntimeError("ManagerSource must not be called on the manager's own event loop")
-        fut = asyncio.run_coroutine_threadsafe(coro, loop)
-        try:
-            return fut.result(self.timeout)
-        except TimeoutError:
-            fut.cancel()
-            raise ValueError(f"the server did not answer within {self.timeout:g} s") from None
+        fut = asyncio.run_coroutine_threadsafe(make(), loop)
+        deadline = time.monotonic() + self.timeout
+        while True:
+            try:
+                return fut.result(0.05)
+            except TimeoutError:
+                if self._closed.is_set() or time.monotonic() >= deadline:
+                    fut.cancel()
+                    why = "the 3D view is stopping" if self._closed.is_set() else \
+                        f"the server did not answer within {self.timeout:g} s"
+                    raise ValueError(why) from None
 
     def snapshot(self, watched: Collection[str]) -> Snapshot:
         from ..sim.columns import COLUMNS
@@ -636,7 +650,7 @@ class ManagerSource:
                     samples[sid] = sample
             return Snapshot(ids, states, samples)
 
-        out: Snapshot = self._run(snap())
+        out: Snapshot = self._run(snap)
         if refresh_ids:
             self._ids, self._ids_at = out.ids, now
         # A watched session that exists but is newer than the cached list: list it at once.
@@ -652,7 +666,7 @@ class ManagerSource:
 
     def patch(self, session_id: str, changes: Mapping[str, Any]) -> Any:
         try:
-            return self._run(self.manager.patch(session_id, dict(changes)))
+            return self._run(lambda: self.manager.patch(session_id, dict(changes)))
         except (ValueError, KeyError):
             raise
         except RuntimeError as exc:  # Conflict, LimitReached
@@ -660,7 +674,7 @@ class ManagerSource:
 
     def reset(self, session_id: str) -> Any:
         try:
-            return self._run(self.manager.reset(session_id))
+            return self._run(lambda: self.manager.reset(session_id))
         except (ValueError, KeyError):
             raise
         except RuntimeError as exc:
