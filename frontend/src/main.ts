@@ -15,7 +15,7 @@ import { ColumnRing } from "./ring";
 import { RunsPanel } from "./runs";
 import { type Batch, type Link, SessionStream } from "./stream";
 import { askToken, getToken, onTokenChange, setToken } from "./token";
-import { viewerUrl } from "./viewer";
+import { setViewerCookies, viewerUrl } from "./viewer";
 
 const $ = (id: string): HTMLElement => document.getElementById(id) as HTMLElement;
 
@@ -43,6 +43,7 @@ class Dashboard {
   private rateWindow: { at: number; n: number }[] = [];
   private lastMetrics = 0;
   private bannerTimer: number | null = null;
+  private viewer: string | null = null;
 
   constructor() {
     this.charts = new LiveCharts($("charts"), this.ring);
@@ -72,7 +73,10 @@ class Dashboard {
     $("session-new").addEventListener("click", () => void this.createSession());
     $("session-delete").addEventListener("click", () => void this.deleteSession());
     $("access").addEventListener("click", () => void this.accessClicked());
-    onTokenChange(() => this.showAccess());
+    onTokenChange(() => {
+      this.showAccess();
+      this.syncViewer();
+    });
     window.addEventListener("hashchange", () => {
       const id = this.hashSession();
       if (id !== this.sessionId) this.switchTo(id);
@@ -127,6 +131,8 @@ class Dashboard {
     const url = viewerUrl(location, info);
     open.href = url;
     frame.dataset.url = url;
+    this.viewer = url;
+    setViewerCookies(this.sessionId, getToken());
     const fallback = $("viewer-fallback");
     // Load the iframe once viser answers (a refused port would show the browser's error page).
     const probe = async (): Promise<void> => {
@@ -143,6 +149,12 @@ class Dashboard {
       }
     };
     await probe();
+  }
+
+  /** Point the 3D view at the current session, with the tab's token (reloads the iframe on a change). */
+  private syncViewer(): void {
+    const frame = $("viewer") as HTMLIFrameElement;
+    if (setViewerCookies(this.sessionId, getToken()) && this.viewer !== null && frame.src) frame.src = this.viewer;
   }
 
   private async refreshSessions(): Promise<void> {
@@ -186,6 +198,7 @@ class Dashboard {
     ($("export") as HTMLAnchorElement).href = api.exportUrl(id);
     ($("session-delete") as HTMLButtonElement).disabled = id === "default";
     this.runs.currentSession = id;
+    this.syncViewer();
     api.session(id).then(
       (s) => {
         if (this.sessionId === id) this.applyState(s);
@@ -231,11 +244,8 @@ class Dashboard {
     $("run-no").textContent = String(s.run);
     $("run-status").textContent = s.status;
     $("run-status").className = s.status === "error" ? "fault" : "";
-    const ev = Object.entries(s.events ?? {}).filter(([, v]) => typeof v === "number" && v !== 0);
-    $("v-events").textContent = ev.length ? ev.map(([k, v]) => `${k} ${v}`).join(", ") : "none";
-    $("v-events").title = Object.entries(s.events ?? {})
-      .map(([k, v]) => `${k}: ${v}`)
-      .join("\n");
+    renderEvents($("v-events"), s.events ?? {});
+    $("ctl-name").textContent = s.controller;
     if (s.status === "error") this.banner(`Session ${s.id} stopped: ${s.error ?? "error"}. Reset to start a new run.`);
     else if ($("banner").dataset.kind === "session") this.banner(null);
     this.runs.currentRun = s.run;
@@ -352,6 +362,29 @@ class Dashboard {
       if ($("banner").dataset.kind !== "session") this.banner(null);
     }, 6000);
   }
+}
+
+/** The controller's counters and timings (SessionState.events), e.g. solves, fallbacks, solve_ms_mean. */
+function renderEvents(el: HTMLElement, events: Record<string, number | undefined>): void {
+  const entries = Object.entries(events).filter((e): e is [string, number] => typeof e[1] === "number");
+  if (entries.length === 0) {
+    el.replaceChildren(Object.assign(document.createElement("dd"), { textContent: "no counters", className: "hint" }));
+    return;
+  }
+  const nodes: HTMLElement[] = [];
+  for (const [k, v] of entries) {
+    const ms = k.endsWith("_ms") || k.includes("_ms_");
+    const name = k.replace(/_ms(_|$)/, "$1").replace(/_/g, " ").trim();
+    const value = Number.isInteger(v) ? String(v) : v.toPrecision(3);
+    const wrap = document.createElement("div");
+    wrap.dataset.key = k;
+    wrap.append(
+      Object.assign(document.createElement("dt"), { textContent: name }),
+      Object.assign(document.createElement("dd"), { textContent: ms ? `${value} ms` : value }),
+    );
+    nodes.push(wrap);
+  }
+  el.replaceChildren(...nodes);
 }
 
 const dash = new Dashboard();

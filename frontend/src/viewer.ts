@@ -12,3 +12,18 @@ export function viewerUrl(loc: Pick<Location, "protocol" | "hostname">, info: Re
   const host = loc.hostname.includes(":") ? `[${loc.hostname}]` : loc.hostname;
   return `${loc.protocol === "https:" ? "https:" : "http:"}//${host}:${port}/`;
 }
+
+/**
+ * Hand the session (and the tab's token, if any) to the viser view through cookies, which are
+ * scoped by host, not port (backend/exoassist/service/viewer3d.py reads `exoassist_session`
+ * and `exoassist_token` from its websocket handshake). Returns whether anything changed, i.e.
+ * whether the iframe must be reloaded.
+ */
+export function setViewerCookies(session: string, token: string | null): boolean {
+  const before = document.cookie;
+  const attrs = "; path=/; SameSite=Strict";
+  document.cookie = `exoassist_session=${encodeURIComponent(session)}${attrs}`;
+  if (token) document.cookie = `exoassist_token=${encodeURIComponent(token)}${attrs}`;
+  else document.cookie = `exoassist_token=; max-age=0${attrs}`;
+  return document.cookie !== before;
+}
