@@ -15,8 +15,13 @@ Design
   commit) of samples is lost.
 * Samples are stored in **chunks**: one row per run per commit holding a float64 blob of
   shape (n, 13) and the index ``k0`` of its first sample.  30 sessions at 200 samples/s
-  and 4 commits/s are 120 small inserts a second instead of 6000 (see
-  ``benchmarks/bench_store.py`` for the measured throughput).
+  and 4 commits/s are 120 small inserts a second instead of 6000.  Measured with
+  ``benchmarks/bench_store.py`` (2 cores, load ~4.8 from other work): 6000 samples/s in
+  30 Hz batches cost the caller 10 us per ``append`` (median; p99 0.12 ms) and the writer
+  1.3 % of its time (commits 3.5 ms mean with fsync); 111 bytes per sample on disk
+  (80 MB per session-hour); a burst commits 1e6 samples/s; reads return 2.6e6 samples/s.
+  One SQLite row per sample would also keep up (about 3e5 rows/s, 2.5 us CPU a row) but
+  takes 146 bytes a sample and reads far slower.
 * The metrics of a run (rms error, ISE, ...) are updated in the same transaction as its
   samples, so a run interrupted by a crash still lists metrics that match exactly the
   samples that survived.
