@@ -237,8 +237,9 @@ class Simulation:
         ctrl = self.controller
         ctx = ctrl.ctx
         assert ctx is not None
-        obs = Observation(self.k, row[0], row[4], row[5], row[1], row[2], row[3], row[7], row[8],
-                          self.config.alpha, self.F_m_prev, self.preview)
+        obs = Observation(k=self.k, t=row[0], y_m=row[4], dy_m=row[5], phi=row[1], dphi=row[2], ddphi=row[3],
+                          F_s=row[7], F_sr=row[8], alpha=self.config.alpha, F_m_prev=self.F_m_prev,
+                          preview=self.preview)
         F_m = float(ctrl.make_step(obs))
         F_m = min(max(F_m, ctx.F_m_min), ctx.F_m_max) if F_m == F_m else F_m
         out = np.array(row)
