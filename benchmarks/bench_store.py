@@ -120,11 +120,16 @@ def row_per_sample(n_rows: int, per_commit: int) -> None:
             conn.executemany(q, ((1, i + j, *r) for j, r in enumerate(data[i:i + per_commit].tolist())))
             conn.execute("COMMIT")
         wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+        names = ", ".join(f'"{c}"' for c in COLUMNS)
+        t_r = time.perf_counter()
+        back = np.array(conn.execute(f"SELECT {names} FROM s WHERE run_id = 1 ORDER BY k").fetchall())
+        t_read = time.perf_counter() - t_r
+        assert np.array_equal(back, data)
         conn.close()
         size = sum(f.stat().st_size for f in Path(d).iterdir())
     print(f"alternative, one row per sample: {n_rows / wall:.0f} rows/s ({per_commit} per commit), "
           f"CPU {cpu / n_rows * 1e6:.1f} us/row -> {cpu / n_rows * 6000 * 100:.0f} % of a core at 6000 rows/s, "
-          f"{size / n_rows:.0f} bytes/sample")
+          f"{size / n_rows:.0f} bytes/sample; read back {n_rows / t_read:.0f} rows/s")
 
 
 def commit_latency(synchronous: str, n: int = 40) -> None:

@@ -21,7 +21,7 @@ Design
   1.3 % of its time (commits 3.5 ms mean with fsync); 111 bytes per sample on disk
   (80 MB per session-hour); a burst commits 1e6 samples/s; reads return 2.6e6 samples/s.
   One SQLite row per sample would also keep up (about 3e5 rows/s, 2.5 us CPU a row) but
-  takes 146 bytes a sample and reads far slower.
+  takes 146 bytes a sample and reads back 10x slower (2.5e5 samples/s).
 * The metrics of a run (rms error, ISE, ...) are updated in the same transaction as its
   samples, so a run interrupted by a crash still lists metrics that match exactly the
   samples that survived.
