@@ -708,7 +708,7 @@ def test_in_headless_chromium(viewer_factory: Any) -> None:
         browser = p.chromium.launch(executable_path=CHROMIUM,
                                     args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
         try:
-            page = browser.new_page(viewport={"width": 1200, "height": 800})
+            page = browser.new_page(viewport={"width": 800, "height": 500})
 
             def alpha_box() -> Any:
                 label = page.locator("label", has_text="alpha").first
@@ -718,16 +718,19 @@ def test_in_headless_chromium(viewer_factory: Any) -> None:
             page.goto(f"http://127.0.0.1:{open_view.port}/")
             box = alpha_box()
             assert box.input_value() == "0.5" and box.is_enabled()
-            box.fill("0.3")
-            box.press("Enter")
+            # force: the WebGL canvas keeps software rendering busy, so skip actionability waits.
+            box.fill("0.3", force=True)
+            page.keyboard.press("Enter")
             wait_until(lambda: sessions.patches == [(DEFAULT_SESSION, {"alpha": 0.3})], timeout=10)
             sessions.patch(DEFAULT_SESSION, {"alpha": 0.8})
             wait_until(lambda: box.input_value() == "0.8", timeout=10)
+            page.close()
+            page = browser.new_page(viewport={"width": 800, "height": 500})
             page.goto(f"http://127.0.0.1:{locked_view.port}/")
             box = alpha_box()
             assert page.locator("[role=slider][aria-valuenow='0.5']").first.get_attribute("aria-disabled") == "true"
-            box.fill("0.9")
-            box.press("Enter")
+            box.fill("0.9", force=True)
+            page.keyboard.press("Enter")
             page.get_by_text("enter the control token first").first.wait_for(timeout=10000)
             wait_until(lambda: box.input_value() == "0.5", timeout=10)
             assert locked_sessions.patches == []
