@@ -252,11 +252,14 @@ class Viewer3D:
 
     def _run(self) -> None:
         next_t = time.monotonic()
+        last_log = -math.inf
         while not self._stop.is_set():
             try:
                 self.tick()
             except Exception:  # the view must outlive any one bad tick (e.g. the server busy)
-                log.exception("3D view tick failed")
+                if time.monotonic() - last_log >= 10.0:  # at most one report per 10 s
+                    last_log = time.monotonic()
+                    log.exception("3D view tick failed (reported at most every 10 s)")
             next_t += self.period
             delay = next_t - time.monotonic()
             if delay < 0:
