@@ -57,7 +57,7 @@ def _error(status: int, message: str, detail: Any = None) -> JSONResponse:
 
 
 def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
-    text = {401: "missing or wrong token", 404: "no such session", 409: "not possible in the session's state",
+    text = {400: "malformed body (not UTF-8 JSON, or nested too deeply)", 401: "missing or wrong token", 404: "no such session", 409: "not possible in the session's state",
             413: "body too large", 422: "invalid input (the message names the field); nothing changed",
             429: "too many sessions or requests"}
     return {c: {"model": ErrorResponse, "description": text[c]} for c in codes}
@@ -163,10 +163,13 @@ def _manager(request: Request) -> SessionManager:
 
 
 Manager = Annotated[SessionManager, Depends(_manager)]
-Auth = [Depends(bearer), Depends(require_token)]
 
 
 def _routes(app: FastAPI) -> None:
+    # The token is enforced by LimitsMiddleware for every change; the dependency documents it in
+    # the OpenAPI page (only when this server has a token: otherwise no Authorization is needed).
+    config: ServiceConfig = app.state.config
+    Auth = [Depends(bearer), Depends(require_token)] if config.token is not None else []
     @app.get("/api/health", response_model=Health, tags=["service"])
     async def health() -> Health:
         return Health()
@@ -185,7 +188,7 @@ def _routes(app: FastAPI) -> None:
         return manager.list()
 
     @app.post("/api/sessions", status_code=201, response_model=SessionCreated, tags=["sessions"],
-              dependencies=Auth, responses=_errors(401, 413, 422, 429))
+              dependencies=Auth, responses=_errors(400, 401, 413, 422, 429))
     async def create_session(body: SessionCreate, manager: Manager) -> SessionCreated:
         return SessionCreated(id=await manager.create(body))
 
@@ -194,7 +197,7 @@ def _routes(app: FastAPI) -> None:
         return manager.get(sid)
 
     @app.patch("/api/sessions/{sid}", response_model=SessionState, tags=["sessions"], dependencies=Auth,
-               responses=_errors(401, 404, 409, 413, 422),
+               responses=_errors(400, 401, 404, 409, 413, 422),
                description=("Change any subset of the settings. alpha applies from the next sample; controller and "
                             "controller_params swap the controller (the run goes on); trajectory, omega and mismatch "
                             "start a new run; speed and paused only pace it."))
@@ -202,23 +205,23 @@ def _routes(app: FastAPI) -> None:
         return await manager.patch(sid, body)
 
     @app.delete("/api/sessions/{sid}", status_code=204, tags=["sessions"], dependencies=Auth,
-                responses=_errors(401, 404, 409, 422), response_class=Response)
+                responses=_errors(400, 401, 404, 409, 413, 422), response_class=Response)
     async def delete_session(sid: SessionId, manager: Manager) -> Response:
         await manager.delete(sid)
         return Response(status_code=204)
 
     @app.post("/api/sessions/{sid}/reset", response_model=SessionState, tags=["sessions"], dependencies=Auth,
-              responses=_errors(401, 404, 409, 413, 422), summary="Start a new run at t = 0")
+              responses=_errors(400, 401, 404, 409, 413, 422), summary="Start a new run at t = 0")
     async def reset_session(sid: SessionId, manager: Manager) -> SessionState:
         return await manager.reset(sid)
 
     @app.post("/api/sessions/{sid}/step", response_model=SessionState, tags=["sessions"], dependencies=Auth,
-              responses=_errors(401, 404, 409, 413, 422), summary="One control period of a paused session")
+              responses=_errors(400, 401, 404, 409, 413, 422), summary="One control period of a paused session")
     async def step_session(sid: SessionId, manager: Manager) -> SessionState:
         return await manager.step(sid)
 
     @app.get("/api/sessions/{sid}/export.csv", tags=["sessions"], response_class=StreamingResponse,
-             responses={**_errors(404, 422), 200: {"content": {"text/csv": {}},
+             responses={**_errors(404, 422), 200: {"content": {"text/csv": {"schema": {"type": "string"}}},
                                                     "description": "header " + ",".join(COLUMNS)}},
              summary="The current run's samples as CSV, with the columns of `exoassist simulate`")
     async def export_csv(sid: SessionId, request: Request, manager: Manager) -> StreamingResponse:

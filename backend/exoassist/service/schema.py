@@ -16,6 +16,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, TypeAdapter, create_model
 
+from ..control import controller_names
 from ..model.params import ESTIMABLE
 from ..sim.columns import COLUMNS, UNITS
 
@@ -35,6 +36,8 @@ Alpha = Annotated[float, Field(ge=0.0, le=1.0, description="assistance coefficie
 Omega = Annotated[float, Field(gt=0.0, le=20.0, description="Traj.I frequency omega [rad/s]")]
 Speed = Annotated[float, Field(ge=0.1, le=10.0, description="simulation speed relative to the wall clock [-]")]
 TrajectoryName = Literal["I", "II", "III"]
+#: The registered controllers (exoassist.control's registry, read once at import).
+ControllerName = Literal[tuple(controller_names())]  # type: ignore[valid-type]
 MismatchKey = Literal[ESTIMABLE]  # type: ignore[valid-type]
 MismatchValue = Annotated[float, Field(ge=-0.9, le=0.9)]
 #: One controller Config field's value: true/false, an integer, a finite number or a choice.
@@ -57,7 +60,7 @@ class Health(Wire):
 class SessionCreate(Wire):
     """POST /api/sessions body."""
 
-    controller: Name = Field(description="a registered controller (GET /api/controllers)")
+    controller: ControllerName = Field(description="a registered controller (GET /api/controllers)")
     trajectory: TrajectoryName
     alpha: Alpha
     omega: Omega = 1.0
@@ -74,7 +77,7 @@ class SessionPatch(Wire):
     defaults when ``controller`` changes too); a mismatch of 0 removes that entry.
     """
 
-    controller: Name | None = None
+    controller: ControllerName | None = None
     trajectory: TrajectoryName | None = None
     alpha: Alpha | None = None
     omega: Omega | None = None

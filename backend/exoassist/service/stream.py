@@ -14,7 +14,8 @@ batches; one that falls beyond the buffer, or cannot take a message for ``send_t
 s, is disconnected with a close reason.  A run change (reset) starts the client on the new
 run at k = 0 after it has read the old run to its end.
 
-Close codes: 1008 policy (too many messages, fell behind, too slow), 1009 message too big,
+Client messages beyond ``ws_msg_rate`` a second are refused (an error reply, nothing done).
+Close codes: 1008 policy (fell behind, too slow), 1009 message too big,
 1001 server shutting down, 4404 no such session (or deleted), 4429 too many connections from
 this address.  A handshake from a foreign Origin is refused (HTTP 403).
 """
@@ -47,8 +48,6 @@ FloatArray = NDArray[np.float64]
 
 #: Most JSON nesting accepted in a client message (the schema needs 3).
 MAX_DEPTH = 8
-#: Refused messages after which a client is disconnected.
-MAX_BAD_MESSAGES = 200
 
 
 def encode_samples(run: int, k0: int, rows: FloatArray) -> str:
@@ -296,7 +295,6 @@ async def _read_loop(ws: WebSocket, client: StreamClient, config: ServiceConfig,
                      sid: str) -> None:
     header_token = bearer_token(ws.headers.get("authorization"))
     rate = RateLimit(config.ws_msg_rate, max(1.0, 2 * config.ws_msg_rate))
-    bad = 0
     while client.close_with is None:
         msg = await ws.receive()
         if msg["type"] == "websocket.disconnect":
@@ -312,7 +310,6 @@ async def _read_loop(ws: WebSocket, client: StreamClient, config: ServiceConfig,
             except UnicodeDecodeError:
                 client.errors.append("messages must be UTF-8 JSON text")
                 client.wake.set()
-                bad += 1
                 continue
         if len(text) > config.max_ws_message or len(text.encode("utf-8", "surrogatepass")) > config.max_ws_message:
             client.request_close(1009, f"message over {config.max_ws_message} bytes")
@@ -331,13 +328,9 @@ async def _read_loop(ws: WebSocket, client: StreamClient, config: ServiceConfig,
                     error = "401: this server needs the control token for changes" if given is None else "401: wrong token"
                 else:
                     error = await _apply(manager, sid, m)
-        if error is not None:
-            bad += 1
+        if error is not None:  # at most 16 replies wait (the oldest are dropped): bounded per client
             client.errors.append(error)
             client.wake.set()
-            if bad > MAX_BAD_MESSAGES:
-                client.request_close(1008, f"more than {MAX_BAD_MESSAGES} refused messages")
-                return
 
 
 async def _apply(manager: SessionManager, sid: str, m: Any) -> str | None:
