@@ -13,8 +13,8 @@ from typing import Any
 
 import pytest
 import websockets
-from _live_server import LiveServer, live, next_of, recv_json
 
+from _live_server import LiveServer, live, next_of, recv_json
 from exoassist.service.auth import bearer_token, is_loopback, origin_allowed, token_matches
 from exoassist.service.config import ConfigError, ServiceConfig
 

@@ -12,7 +12,7 @@ values are relative errors e (estimated = true * (1 + e)) in [-0.9, 0.9].
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, TypeAdapter, create_model
 
@@ -37,7 +37,10 @@ Omega = Annotated[float, Field(gt=0.0, le=20.0, description="Traj.I frequency om
 Speed = Annotated[float, Field(ge=0.1, le=10.0, description="simulation speed relative to the wall clock [-]")]
 TrajectoryName = Literal["I", "II", "III"]
 #: The registered controllers (exoassist.control's registry, read once at import).
-ControllerName = Literal[tuple(controller_names())]  # type: ignore[valid-type]
+if TYPE_CHECKING:
+    ControllerName = str
+else:
+    ControllerName = Literal[tuple(controller_names())]
 MismatchKey = Literal[ESTIMABLE]  # type: ignore[valid-type]
 MismatchValue = Annotated[float, Field(ge=-0.9, le=0.9)]
 #: One controller Config field's value: true/false, an integer, a finite number or a choice.

@@ -18,9 +18,9 @@ from typing import Any
 
 from ..control import ControllerError, controller_class, controller_names, make_controller
 from ..control.base import ControlContext
+from ..model.numeric import check_trajectory
 from ..model.params import DEFAULT_PARAMS_PATH, ParameterError, Parameters, load_parameters
 from ..model.trajectory import TrajectoryError, builtin_trajectory
-from ..model.numeric import check_trajectory
 from ..sim import Simulation, SimulationConfig
 from ..sim.simulation import CHECK_HORIZON
 
