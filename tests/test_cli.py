@@ -271,7 +271,7 @@ def test_tune_writes_a_file_simulate_accepts(tmp_path: Path, capsys: pytest.Capt
     assert rc == 0, err
     text = out.read_text()
     doc = tomllib.loads(text)
-    assert set(doc) == {"none", "pid"} and set(doc["pid"]) >= {"kp", "ki", "kd"}
+    assert set(doc) == {"none", "pid"} and set(doc["pid"]) == {"kp", "ki", "kd"}
     assert "# [none] kept" in text
     made_by = [ln for ln in text.splitlines() if ln.startswith("# [pid] made by: ")]
     assert made_by and "--budget 4" in made_by[0] and "--control-period 0.005" in made_by[0]

@@ -104,6 +104,8 @@ def comments_for(args: argparse.Namespace, res: TuneResult, workers: int) -> lis
         f"tuned fields: {', '.join(tuned)})",
         f"[{res.controller}] ISE {res.best_ise:.6g} N^2 s over {args.duration:g} s "
         f"(controller defaults: {res.start_ise:.6g} N^2 s); {res.n_runs} simulations, {res.n_failed} failed",
+        f"[{res.controller}] other fields at the controller's defaults when tuned: "
+        + (", ".join(f"{k} = {v}" for k, v in res.best_config.items() if k not in tuned) or "none"),
         *extra,
     ]
 
@@ -145,7 +147,8 @@ def main(args: argparse.Namespace) -> int:
         raise CliError(f"--controller: {exc}") from None
     cls = controller_class(args.controller).Config
     defaults = cls().as_dict()
-    values = {k: v for k, v in res.best_config.items()}
+    tuned_names = [a.name for a in axes_for(args.controller)]
+    values = {k: res.best_config[k] for k in tuned_names}  # the other fields stay the controller's defaults
     try:
         text = merged_text(existing, args.controller, values, comments_for(args, res, workers), PREAMBLE)
     except Exception as exc:
