@@ -150,3 +150,25 @@ def test_unreadable_or_invalid_tuning_files_are_refused(tmp_path: Path) -> None:
     p.write_text("[pid\nkp = 1")
     with pytest.raises(TuningError, match="not valid TOML"):
         load_tuning(p)
+
+
+def test_shipped_tuning_loads_and_every_table_was_made_by_the_same_procedure() -> None:
+    import re
+    import shlex
+
+    from exoassist.sim.tuning_file import DEFAULT_TUNING_PATH, default_tuning
+
+    tuning = default_tuning()
+    assert {"pid", "dmc", "nmpc"} <= set(tuning)
+    text = DEFAULT_TUNING_PATH.read_text()
+    procedures = {}
+    for name in ("pid", "dmc", "nmpc"):
+        m = re.search(rf"^# \[{name}\] made by: (.+)$", text, re.M)
+        assert m, f"[{name}] has no 'made by' comment"
+        words = shlex.split(m.group(1))
+        assert words[:4] == ["exoassist", "tune", "--controller", name]
+        opts = dict(zip(words[4::2], words[5::2], strict=True))
+        assert opts["--trajectory"] == "I"
+        assert set(tuning[name]) == {a.name for a in axes_for(name)}  # only the tuned fields are pinned
+        procedures[name] = {k: v for k, v in opts.items() if k != "--controller"}
+    assert procedures["pid"] == procedures["dmc"] == procedures["nmpc"]
