@@ -112,6 +112,7 @@ async def _serve(args: argparse.Namespace, config: Any) -> int:
         try:
             viewer3d.start_viewer(app.state.manager, args.viser_port, args.host, config.token)
             viewer_started = True
+            app.state.viser_port = args.viser_port  # GET /api/health tells the page where the 3D view is
         except OSError as exc:
             logging.getLogger("exoassist").error("3D view not started on port %d: %s", args.viser_port, exc)
 

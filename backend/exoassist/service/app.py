@@ -170,9 +170,9 @@ def _routes(app: FastAPI) -> None:
     # the OpenAPI page (only when this server has a token: otherwise no Authorization is needed).
     config: ServiceConfig = app.state.config
     Auth = [Depends(bearer), Depends(require_token)] if config.token is not None else []
-    @app.get("/api/health", response_model=Health, tags=["service"])
-    async def health() -> Health:
-        return Health()
+    @app.get("/api/health", response_model=Health, response_model_exclude_none=True, tags=["service"])
+    async def health(request: Request) -> Health:
+        return Health(viser_port=getattr(request.app.state, "viser_port", None))
 
     @app.get("/api/schema", tags=["service"], summary="JSON Schema of every wire model (HTTP bodies, websocket messages)")
     async def schema() -> dict[str, Any]:

@@ -58,6 +58,7 @@ class Wire(BaseModel):
 
 class Health(Wire):
     status: Literal["ok"] = "ok"
+    viser_port: int | None = Field(default=None, description="port of the viser 3D view on this host; null when it is not running")
 
 
 class SessionCreate(Wire):

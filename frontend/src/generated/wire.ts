@@ -92,6 +92,10 @@ export interface ErrorResponse {
  */
 export interface Health {
   status?: "ok";
+  /**
+   * port of the viser 3D view on this host; null when it is not running
+   */
+  viser_port?: number | null;
 }
 /**
  * Client -> server: the same changes as PATCH.
