@@ -24,7 +24,10 @@ class TrajectoryError(ValueError):
 class Trajectory(Protocol):
     """Anything that gives phi, phi', phi'' at given times."""
 
-    name: str
+    @property
+    def name(self) -> str:
+        """A short label (``"I"``, ``"II"``, ``"III"``, ``"harmonics"``, a file name)."""
+        ...
 
     def evaluate(self, t: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Return (phi [rad], phi' [rad/s], phi'' [rad/s^2]) at times ``t`` [s]."""
