@@ -70,7 +70,6 @@ async function send(method: string, path: string, body?: unknown, attempt = 0): 
 
 export const api = {
   health: () => send("GET", "/api/health") as Promise<Record<string, unknown>>,
-  config: () => send("GET", "/api/config") as Promise<Record<string, unknown>>,
   sessions: () => send("GET", "/api/sessions") as Promise<SessionState[] | { sessions: SessionState[] }>,
   session: (id: string) => send("GET", `/api/sessions/${encodeURIComponent(id)}`) as Promise<SessionState>,
   create: (body: SessionCreate) => send("POST", "/api/sessions", body) as Promise<{ id: string }>,

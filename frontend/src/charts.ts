@@ -7,7 +7,7 @@
  * two points per pixel column, into reused Float64Arrays that every chart shares.
  */
 import uPlot from "uplot";
-import type { Column } from "./columns";
+import { type Column, DEFAULT_F_M_LIMITS } from "./columns";
 import type { ColumnRing } from "./ring";
 
 interface SeriesSpec {
@@ -89,7 +89,8 @@ export class LiveCharts {
   private raf = 0;
   private lastDraw = 0;
   windowSeconds = 10;
-  limits = { min: -1500, max: 1500 };
+  /** Saturation limits drawn on the F_m chart [N]; the paper's, unless the server says otherwise. */
+  limits: { min: number; max: number } = { ...DEFAULT_F_M_LIMITS };
   /** Points drawn in the last frame (exposed for tests as data-points on each chart). */
   points = 0;
   frames = 0;
@@ -230,8 +231,19 @@ export class LiveCharts {
     this.draw();
   }
 
+  /** Duration of the last redraw and its running mean [ms] (shown on the page). */
+  drawMs = 0;
+  drawMsMean = 0;
+
   /** Copy the current window out of the ring and hand it to every chart. */
   draw(): void {
+    const t0 = performance.now();
+    this.drawCharts();
+    this.drawMs = performance.now() - t0;
+    this.drawMsMean = this.frames <= 1 ? this.drawMs : 0.95 * this.drawMsMean + 0.05 * this.drawMs;
+  }
+
+  private drawCharts(): void {
     const ring = this.ring;
     const n = ring.length;
     let start = 0;

@@ -25,7 +25,8 @@ export const UNITS: Record<Column, string> = {
 };
 
 /**
- * Motor force saturation limits [N] used when the session state does not carry them:
- * the paper's F_m_min / F_m_max (Sec. V), also the values of models/fum_physio.toml.
+ * Motor force saturation limits [N] drawn on the F_m chart: the paper's F_m_min / F_m_max
+ * (Sec. V), also the values of models/fum_physio.toml. Neither the session state nor
+ * /api/health carries them (yet); when /api/health names F_m_min and F_m_max the page uses those.
  */
 export const DEFAULT_F_M_LIMITS = { min: -1500, max: 1500 } as const;

@@ -6,7 +6,7 @@ import "uplot/dist/uPlot.min.css";
 import "./styles.css";
 import { ApiError, api } from "./api";
 import { LiveCharts } from "./charts";
-import { COLUMNS, DEFAULT_F_M_LIMITS } from "./columns";
+import { COLUMNS } from "./columns";
 import { ContiguityChecker } from "./contiguity";
 import { Controls } from "./controls";
 import type { ControllerInfo, SessionState } from "./generated/wire";
@@ -110,51 +110,72 @@ class Dashboard {
     }
   }
 
-  /** The viser view: same host as the page, port from the server (/api/config or /api/health). */
+  /**
+   * The viser view: same host as the page, on the port GET /api/health names (`viser_port`,
+   * present once the view runs). Without it the page does not guess a port (another server's
+   * viser could answer there); it keeps asking every 5 s.
+   */
   private async setupViewer(): Promise<void> {
     const frame = $("viewer") as HTMLIFrameElement;
     const open = $("viewer-open") as HTMLAnchorElement;
-    const info: Record<string, unknown> = {};
-    for (const get of [api.config, api.health]) {
-      try {
-        Object.assign(info, await get());
-        if (typeof info.viser_port === "number" || typeof info.viewer_url === "string") break;
-      } catch {
-        // try the next source
-      }
-    }
-    const limits = info.F_m_limits as { min?: unknown; max?: unknown } | undefined;
-    const lo = typeof info.F_m_min === "number" ? info.F_m_min : limits?.min;
-    const hi = typeof info.F_m_max === "number" ? info.F_m_max : limits?.max;
-    if (typeof lo === "number" && typeof hi === "number" && lo < hi) this.charts.limits = { min: lo, max: hi };
-    else this.charts.limits = { ...DEFAULT_F_M_LIMITS };
-    const url = viewerUrl(location, info);
-    open.href = url;
-    frame.dataset.url = url;
-    this.viewer = url;
-    setViewerCookies(this.sessionId, getToken());
     const fallback = $("viewer-fallback");
-    // Load the iframe once viser answers (a refused port would show the browser's error page).
-    const probe = async (): Promise<void> => {
-      try {
-        await fetch(url, { mode: "no-cors", cache: "no-store" });
+    const toggle = $("viewer-toggle") as HTMLButtonElement;
+    const wanted = (): boolean => localStorage.getItem("exoassist.viewer") !== "off";
+    const show = (): void => {
+      const on = wanted();
+      toggle.textContent = on ? "Hide" : "Show";
+      toggle.setAttribute("aria-pressed", String(on));
+      if (!on) {
+        frame.hidden = true;
+        frame.removeAttribute("src");
+        fallback.hidden = false;
+        fallback.textContent = "3D view hidden (it renders in this tab and costs CPU without a GPU).";
+      } else if (this.viewer !== null) {
         fallback.hidden = true;
         frame.hidden = false;
-        if (frame.src !== url) frame.src = url;
-      } catch {
-        frame.hidden = true;
-        fallback.hidden = false;
-        fallback.textContent = `3D view (viser) not reachable at ${url} — retrying`;
-        window.setTimeout(() => void probe(), 5000);
+        setViewerCookies(this.sessionId, getToken());
+        if (frame.getAttribute("src") !== this.viewer) frame.src = this.viewer;
       }
     };
-    await probe();
+    toggle.addEventListener("click", () => {
+      localStorage.setItem("exoassist.viewer", wanted() ? "off" : "on");
+      show();
+    });
+    for (;;) {
+      let info: Record<string, unknown> = {};
+      try {
+        info = await api.health();
+      } catch {
+        // server away: the stream shows it; ask again below
+      }
+      const limits = { min: info.F_m_min, max: info.F_m_max };
+      if (typeof limits.min === "number" && typeof limits.max === "number" && limits.min < limits.max) {
+        this.charts.limits = { min: limits.min, max: limits.max };
+      }
+      const url = viewerUrl(location, info);
+      if (url !== null) {
+        this.viewer = url;
+        open.href = url;
+        open.hidden = false;
+        frame.dataset.url = url;
+        show();
+        return;
+      }
+      open.hidden = true;
+      if (wanted()) {
+        fallback.hidden = false;
+        fallback.textContent = "The 3D view (viser) is not running on this server yet.";
+      }
+      await new Promise((r) => window.setTimeout(r, 5000));
+    }
   }
 
   /** Point the 3D view at the current session, with the tab's token (reloads the iframe on a change). */
   private syncViewer(): void {
     const frame = $("viewer") as HTMLIFrameElement;
-    if (setViewerCookies(this.sessionId, getToken()) && this.viewer !== null && frame.src) frame.src = this.viewer;
+    if (setViewerCookies(this.sessionId, getToken()) && this.viewer !== null && frame.getAttribute("src")) {
+      frame.src = this.viewer;
+    }
   }
 
   private async refreshSessions(): Promise<void> {
@@ -290,6 +311,7 @@ class Dashboard {
     $("s-faults").className = faults ? "fault" : "";
     $("s-resyncs").textContent = String(this.resyncs);
     $("s-reconnects").textContent = String(this.stream?.reconnects ?? 0);
+    $("s-draw").textContent = this.charts.frames ? this.charts.drawMsMean.toFixed(1) : "–";
   }
 
   private showLink(l: Link, detail: string): void {

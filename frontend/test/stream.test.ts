@@ -48,8 +48,12 @@ describe("backoff", () => {
 describe("viewerUrl", () => {
   it("uses the page's host and the port the server gives", () => {
     expect(viewerUrl({ protocol: "http:", hostname: "lab-pc" }, { viser_port: 8123 })).toBe("http://lab-pc:8123/");
-    expect(viewerUrl({ protocol: "http:", hostname: "::1" }, {})).toBe("http://[::1]:8080/");
-    expect(viewerUrl({ protocol: "http:", hostname: "h" }, { viser_port: "x" })).toBe("http://h:8080/");
+    expect(viewerUrl({ protocol: "http:", hostname: "::1" }, { viser_port: 8080 })).toBe("http://[::1]:8080/");
+  });
+  it("guesses no port when the server names none", () => {
+    expect(viewerUrl({ protocol: "http:", hostname: "h" }, {})).toBeNull();
+    expect(viewerUrl({ protocol: "http:", hostname: "h" }, { viser_port: "8080" })).toBeNull();
+    expect(viewerUrl({ protocol: "http:", hostname: "h" }, { viser_port: 70000 })).toBeNull();
   });
 });
 

@@ -79,6 +79,7 @@ class Server:
     log: Path
     proc: subprocess.Popen[bytes] | None = None
     extra: list[str] = field(default_factory=list)
+    client: httpx.Client | None = None
 
     @property
     def url(self) -> str:
@@ -105,6 +106,9 @@ class Server:
         raise RuntimeError(f"exoassist serve did not answer /api/health within {timeout} s:\n{self.log.read_text()[-3000:]}")
 
     def stop(self) -> None:
+        if self.client is not None:
+            self.client.close()
+            self.client = None
         if self.proc is None or self.proc.poll() is not None:
             return
         self.proc.send_signal(signal.SIGTERM)
@@ -115,7 +119,11 @@ class Server:
             self.proc.wait(timeout=5)
 
     def api(self, method: str, path: str, **kw: Any) -> httpx.Response:
-        return httpx.request(method, f"{self.url}{path}", timeout=10.0, **kw)
+        """One request on a kept-alive client (a fresh httpx client costs ~20 ms: it would
+        count in the latencies measured)."""
+        if self.client is None:
+            self.client = httpx.Client(base_url=self.url, timeout=10.0)
+        return self.client.request(method, path, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -176,8 +184,13 @@ class PageErrors:
 def new_page(browser: Any) -> Iterator[Callable[..., tuple[Any, PageErrors]]]:
     contexts: list[Any] = []
 
-    def make(width: int = 1280, height: int = 800, **kw: Any) -> tuple[Any, PageErrors]:
+    def make(width: int = 1280, height: int = 800, viewer: bool = False, **kw: Any) -> tuple[Any, PageErrors]:
+        """A page in a fresh context (its own sessionStorage: a new tab). ``viewer=False`` hides
+        the embedded viser view, as the page's Hide button does: headless Chromium renders its
+        WebGL in software, in the page's own renderer process."""
         ctx = browser.new_context(viewport={"width": width, "height": height}, **kw)
+        if not viewer:
+            ctx.add_init_script("localStorage.setItem('exoassist.viewer', 'off')")
         contexts.append(ctx)
         page = ctx.new_page()
         page.set_default_timeout(15_000)

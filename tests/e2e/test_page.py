@@ -261,3 +261,35 @@ def test_every_control_has_an_accessible_name(server: Any, new_page: Callable[..
         .filter((el) => !(el.labels && el.labels.length) && !el.getAttribute('aria-label') && !el.textContent.trim())
         .map((el) => el.outerHTML.slice(0, 80))""")
     assert unnamed == []
+
+
+def test_3d_view_is_embedded_and_follows_the_page_session(server: Any, new_page: Callable[..., Any],
+                                                          shot: Callable[..., Any]) -> None:
+    poll(lambda: server.api("GET", "/api/health").json().get("viser_port") == server.viser_port, timeout=30)
+    page, errors = new_page(viewer=True)
+    page.goto(f"{server.url}/")
+    wait_live(page)
+    want = f"http://127.0.0.1:{server.viser_port}/"
+    page.wait_for_function(f"document.getElementById('viewer').getAttribute('src') === '{want}'", timeout=20_000)
+    view = page.frame_locator("#viewer")
+    view.get_by_text("default - running").first.wait_for(timeout=30_000)
+
+    # A session of one's own: the page hands it to viser (cookie) and reloads the view on it.
+    page.click("#session-new")
+    page.wait_for_function("location.hash.startsWith('#session=')")
+    sid = page.evaluate("decodeURIComponent(location.hash.slice('#session='.length))")
+    assert f"exoassist_session={sid}" in page.evaluate("document.cookie")
+    view.get_by_text(f"{sid} - running").first.wait_for(timeout=30_000)
+    page.wait_for_timeout(1500)
+    shot(page, "dashboard-with-3d-view")
+
+    # Hide stops the embedded view (and is remembered); Show brings it back.
+    page.click("#viewer-toggle")
+    assert page.locator("#viewer").is_hidden()
+    assert page.locator("#viewer").get_attribute("src") is None
+    page.click("#viewer-toggle")
+    page.wait_for_function(f"document.getElementById('viewer').getAttribute('src') === '{want}'")
+    page.once("dialog", lambda d: d.accept())
+    page.click("#session-delete")
+    page.wait_for_function("location.hash === ''")
+    assert errors.items == []
