@@ -7,7 +7,7 @@ import "./styles.css";
 import { ApiError, api } from "./api";
 import { LiveCharts } from "./charts";
 import { COLUMNS } from "./columns";
-import { ContiguityChecker } from "./contiguity";
+import { ContiguityChecker, overlapMatches } from "./contiguity";
 import { Controls } from "./controls";
 import type { ControllerInfo, SessionState } from "./generated/wire";
 import { metricsOfRing } from "./metrics";
@@ -44,6 +44,7 @@ class Dashboard {
   private lastMetrics = 0;
   private bannerTimer: number | null = null;
   private viewer: string | null = null;
+  private firstState = false;
 
   constructor() {
     this.charts = new LiveCharts($("charts"), this.ring);
@@ -70,6 +71,9 @@ class Dashboard {
     win.addEventListener("input", setWindow);
     setWindow();
     $("session-select").addEventListener("change", (ev) => this.switchTo((ev.target as HTMLSelectElement).value));
+    // Sessions others created show up when the list is opened.
+    $("session-select").addEventListener("pointerdown", () => void this.refreshSessions());
+    $("session-select").addEventListener("focus", () => void this.refreshSessions());
     $("session-new").addEventListener("click", () => void this.createSession());
     $("session-delete").addEventListener("click", () => void this.deleteSession());
     $("access").addEventListener("click", () => void this.accessClicked());
@@ -189,6 +193,11 @@ class Dashboard {
       // keep "default"
     }
     if (!ids.includes(this.sessionId)) ids.push(this.sessionId);
+    const shown = [...sel.options].map((o) => o.value);
+    if (shown.length === ids.length && shown.every((v, i) => v === ids[i])) {
+      sel.value = this.sessionId;
+      return;
+    }
     sel.replaceChildren(
       ...ids.map((id) => {
         const o = document.createElement("option");
@@ -233,7 +242,18 @@ class Dashboard {
       state: (s) => this.applyState(s),
       error: (m) => this.flash(m),
       link: (l, d) => this.showLink(l, d),
-      connected: () => this.checker.connected(),
+      connected: () => {
+        this.checker.connected();
+        this.firstState = true;
+      },
+      gone: (reason) => {
+        if (this.sessionId !== id) return;
+        void this.refreshSessions();
+        if (id !== "default") {
+          this.switchTo("default");
+          this.flash(`Session ${id} is gone (${reason}); showing the shared default session.`, "info");
+        } else this.flash(`Session ${id}: ${reason}`);
+      },
     });
     this.stream.start();
   }
@@ -243,22 +263,43 @@ class Dashboard {
     if (this.lastBatchAt > 0) this.gapMs.push(now - this.lastBatchAt);
     if (this.gapMs.length > 400) this.gapMs.splice(0, this.gapMs.length - 400);
     this.lastBatchAt = now;
-    const check = this.checker.check(b.run, b.k0, b.n);
+    const before = this.checker.expected;
+    let check = this.checker.check(b.run, b.k0, b.n);
+    if (check.skip > 0 && !this.sameAsHeld(b, check.skip, before as number)) {
+      // Same run number but other samples (e.g. the server restarted): a new stream.
+      this.checker.forget();
+      this.checker.connected();
+      check = this.checker.check(b.run, b.k0, b.n);
+    }
     if (check.verdict !== "append") {
       this.ring.clear();
       if (check.resync) this.resyncs++;
       if (check.verdict === "gap") console.warn(`exoassist: ${check.missing} samples missing before k0=${b.k0}`);
       if (check.verdict === "repeat") console.warn(`exoassist: ${check.missing} samples repeated at k0=${b.k0}`);
     }
-    this.ring.append(b.data, b.n);
-    this.received += b.n;
+    this.ring.append(b.data, b.n - check.skip, check.skip);
+    this.received += b.n - check.skip;
     this.batches++;
     this.rateWindow.push({ at: now, n: b.n });
     this.charts.markDirty();
   }
 
+  /**
+   * Whether the last of the `skip` leading samples of a post-reconnect batch equals, in every
+   * column, the sample with the same k that the ring holds (`expected` = k after the ring's newest).
+   */
+  private sameAsHeld(b: Batch, skip: number, expected: number): boolean {
+    return overlapMatches(this.ring, b.data, b.k0, skip, expected);
+  }
+
   private applyState(s: SessionState): void {
     if (s.id !== this.sessionId) return;
+    if (this.firstState) {
+      // The first state after a (re)connect: a run that is behind what the page holds is not the
+      // run the page was showing (the server restarted): start afresh rather than wait for it.
+      this.firstState = false;
+      if (this.ring.length > 0 && s.run === this.checker.currentRun && s.t < this.ring.last("t")) this.checker.forget();
+    }
     this.state = s;
     this.controls.apply(s);
     $("sim-t").textContent = fmt(s.t, 2);

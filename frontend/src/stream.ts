@@ -22,6 +22,8 @@ export interface StreamHandlers {
   error(message: string): void;
   link(link: Link, detail: string): void;
   connected(): void;
+  /** The server closed with 4404: the session does not exist (any more); no reconnect. */
+  gone(reason: string): void;
 }
 
 /** Reconnect delays [ms]: 250, 500, 1000 ... capped at 8000, each with +-20 % jitter. */
@@ -162,6 +164,12 @@ export class SessionStream {
     ws.onclose = (ev: CloseEvent) => {
       this.ws = null;
       if (this.stopped) return;
+      if (ev.code === 4404) {
+        this.stopped = true;
+        this.handlers.link("closed", ev.reason || "no such session");
+        this.handlers.gone(ev.reason || "no such session");
+        return;
+      }
       const why = ev.reason ? `${ev.code} ${ev.reason}` : `code ${ev.code}`;
       this.schedule(why);
     };

@@ -74,5 +74,10 @@ def test_page_reconnects_after_the_server_restarts(serve: Callable[..., Any], ne
     n = number(page, "samples-received")
     poll(lambda: number(page, "samples-received") > n + 50, timeout=15)
     assert int(text(page, "reconnects")) >= 1
-    assert int(text(page, "resyncs")) >= 2  # the first connection and the one after the restart
+    # The restarted server's run either continues what the page holds sample for sample (the
+    # simulation is deterministic: its backlog overlaps the old one exactly) or is a new stream
+    # (a resync); never a fault.
+    assert int(text(page, "resyncs")) >= 1
     assert text(page, "stream-faults") == "0 · 0"
+    t_before = number(page, "sim-t")
+    poll(lambda: number(page, "sim-t") > t_before, timeout=10)

@@ -293,3 +293,18 @@ def test_3d_view_is_embedded_and_follows_the_page_session(server: Any, new_page:
     page.click("#session-delete")
     page.wait_for_function("location.hash === ''")
     assert errors.items == []
+
+
+def test_session_deleted_elsewhere_sends_the_page_back_to_default(server: Any, new_page: Callable[..., Any]) -> None:
+    sid = server.api("POST", "/api/sessions", json={"controller": "none", "trajectory": "II", "alpha": 0.3}).json()["id"]
+    page, errors = new_page()
+    page.goto(f"{server.url}/#session={sid}")
+    wait_live(page)
+    assert page.get_by_test_id("session-select").input_value() == sid
+    assert page.get_by_test_id("trajectory").input_value() == "II"
+    assert server.api("DELETE", f"/api/sessions/{sid}").status_code == 204
+    page.wait_for_function("location.hash === ''")
+    assert "gone" in page.locator("#banner").inner_text()
+    wait_live(page)
+    assert page.get_by_test_id("session-select").input_value() == "default"
+    assert errors.items == []
