@@ -271,8 +271,8 @@ def register(subparsers: Any) -> None:
 
     p = add_command(subparsers, "bench", "NMPC and closed-loop step times, real-time factor",
                     __doc__ or "")
-    p.add_argument("--seconds", type=_seconds(0.5, 600.0), default=10.0,
-                   help="simulated seconds per step-time measurement (default 10)")
+    p.add_argument("--seconds", type=_seconds(0.5, 600.0), default=20.0,
+                   help="simulated seconds per step-time measurement (default 20)")
     p.add_argument("--long", type=_seconds(1.0, 600.0), default=60.0,
                    help="simulated seconds of the nmpc-vs-none run (default 60)")
     p.add_argument("--horizons", type=_horizons, default=[10, 20, 40], help="NMPC horizons n_p (default 10,20,40)")
