@@ -173,12 +173,15 @@ async def bench(args: argparse.Namespace) -> dict[str, Any]:
                                                measure_from)) for lg in logs]
             await asyncio.sleep(max(0.0, measure_from - time.monotonic()))
             cpu0 = {p: _cpu_s(p) for p in pids}
+            me0 = _cpu_s(os.getpid())
             states0 = {s["id"]: s["t"] for s in (await h.get("/api/sessions")).json()}
             w0 = time.monotonic()
             await asyncio.sleep(args.duration)
             wall = time.monotonic() - w0
             states1 = {s["id"]: s for s in (await h.get("/api/sessions")).json()}
             cpu1 = {p: _cpu_s(p) for p in pids}
+            me1 = _cpu_s(os.getpid())
+            server_stats = (await h.get("/api/stats")).json()
             rss2 = sum(_rss_kib(p) for p in pids)
             stop.set()
             await asyncio.gather(*tasks, return_exceptions=True)
@@ -216,7 +219,8 @@ async def bench(args: argparse.Namespace) -> dict[str, Any]:
         "closed_clients": [c["closed"] for c in per_client if c["closed"]],
         "session_pace_min": min(sess_pace) if sess_pace else None,
         "session_status": sorted({states1[s]["status"] for s in ids if s in states1}),
-        "cpu_percent": cpu,
+        "cpu_percent": cpu, "bench_clients_cpu_percent": 100 * (me1 - me0) / wall,
+        "server_loop_lag_ms": server_stats.get("loop_lag_ms"), "server_workers": server_stats.get("workers"),
         "rss_mib": {"before_sessions": rss0 / 1024, "with_sessions": rss1 / 1024, "after_run": rss2 / 1024},
         "rss_per_session_mib": (rss2 - rss0) / 1024 / max(1, args.sessions),
         "per_client": per_client,

@@ -81,7 +81,11 @@ def main(args: argparse.Namespace) -> int:
     except ConfigError as exc:
         raise CliError(str(exc)) from None
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    return asyncio.run(_serve(args, config))
+    try:  # uvloop (with uvicorn[standard]) makes the many small websocket writes cheaper
+        import uvloop
+    except ImportError:  # pragma: no cover
+        return asyncio.run(_serve(args, config))
+    return int(uvloop.run(_serve(args, config)))
 
 
 async def _serve(args: argparse.Namespace, config: Any) -> int:
@@ -93,6 +97,9 @@ async def _serve(args: argparse.Namespace, config: Any) -> int:
     uconfig = uvicorn.Config(
         app, host=args.host, port=args.port, log_level=args.log_level, ws="websockets-sansio",
         ws_max_size=config.max_ws_message, ws_ping_interval=20.0, ws_ping_timeout=20.0,
+        # per-message deflate would compress every batch once per client (no sharing of the
+        # encoded batch): CPU the stepping needs; samples are ~50 KB/s per client uncompressed.
+        ws_per_message_deflate=False,
         timeout_graceful_shutdown=5, lifespan="on", h11_max_incomplete_event_size=config.max_body,
     )
     server = uvicorn.Server(uconfig)

@@ -174,6 +174,12 @@ def _routes(app: FastAPI) -> None:
     async def health(request: Request) -> Health:
         return Health(viser_port=getattr(request.app.state, "viser_port", None))
 
+    @app.get("/api/stats", tags=["service"], summary="Engine counters: sessions, clients, worker load, loop lag")
+    async def stats(request: Request, manager: Manager) -> dict[str, Any]:
+        hub: Hub = request.app.state.hub
+        return {**manager.stats(), "clients": len(hub.clients),
+                "encode_cache": {"hits": hub.cache.hits, "misses": hub.cache.misses}}
+
     @app.get("/api/schema", tags=["service"], summary="JSON Schema of every wire model (HTTP bodies, websocket messages)")
     async def schema() -> dict[str, Any]:
         return wire_json_schema()

@@ -19,15 +19,16 @@ import asyncio
 import contextlib
 import math
 import os
+import pickle
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
 import traceback
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from multiprocessing.connection import Connection
 from typing import Literal, Protocol
 
 import numpy as np
@@ -208,9 +209,30 @@ class ThreadWorker:
         return os.getpid()
 
 
-def _worker_main(conn: Connection) -> None:
-    """Body of a worker process: execute command lists until told to exit or the pipe closes."""
-    # The server process decides when we stop (it sends None or closes the pipe): a SIGINT or
+#: Frame header on the worker socket: the pickle's length in bytes.
+_HEADER = struct.Struct("!Q")
+
+
+def _pack(obj: object) -> bytes:
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    return _HEADER.pack(len(data)) + data
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytes:
+    buf = bytearray(n)
+    view = memoryview(buf)
+    got = 0
+    while got < n:
+        k = sock.recv_into(view[got:])
+        if k == 0:
+            raise EOFError("the peer closed the socket")
+        got += k
+    return bytes(buf)
+
+
+def _worker_main(sock: socket.socket) -> None:
+    """Body of a worker process: execute command lists until told to exit or the socket closes."""
+    # The server process decides when we stop (it sends None or closes the socket): a SIGINT or
     # SIGTERM sent to the whole process group (Ctrl-C, `timeout`, a container stop) must not
     # kill the worker before the server has flushed every run's record.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -219,33 +241,35 @@ def _worker_main(conn: Connection) -> None:
 
     controller_names()  # import every controller once, before the first session
     core = WorkerCore()
+    sock.setblocking(True)
     while True:
         try:
-            cmds = conn.recv()
+            (n,) = _HEADER.unpack(_recv_exact(sock, _HEADER.size))
+            cmds = pickle.loads(_recv_exact(sock, n))
         except (EOFError, OSError):
             break
         if cmds is None:
             break
         try:
-            conn.send(core.handle(cmds))
-        except (BrokenPipeError, OSError):
+            sock.sendall(_pack(core.handle(cmds)))
+        except OSError:
             break
 
 
 class ProcessWorker:
-    """A WorkerCore in its own Python process, talking over a socket pair.
+    """A WorkerCore in its own Python process, talking over a socket pair (length-prefixed pickles).
 
     The child is a fresh interpreter (``python -c``) that imports only this module, never the
     parent's ``__main__`` (unlike multiprocessing's spawn), so any script or server that
     creates the app may start workers.  The child ends when the parent closes the socket or
     dies (EOF), and ignores SIGINT/SIGTERM so a signal to the whole process group leaves the
-    shutdown to the server.
+    shutdown to the server.  The parent side uses the event loop's socket API (no thread, no
+    blocking while the worker computes).
     """
 
     def __init__(self) -> None:
         self._proc: subprocess.Popen[bytes] | None = None
-        self._conn: Connection | None = None
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="exoassist-pipe")
+        self._sock: socket.socket | None = None
         self._dead = False
 
     async def start(self) -> None:
@@ -257,54 +281,74 @@ class ProcessWorker:
                                           close_fds=True)
         finally:
             child.close()
-        self._conn = Connection(parent.detach())
+        parent.setblocking(False)
+        self._sock = parent
         await self.call([Cmd("ping")])
 
-    def _roundtrip(self, cmds: list[Cmd]) -> list[Result]:
-        assert self._conn is not None and self._proc is not None
+    def _died(self, exc: BaseException) -> WorkerDied:
+        self._dead = True
+        assert self._proc is not None
         try:
-            self._conn.send(cmds)
-            results: list[Result] = self._conn.recv()
-            return results
-        except (EOFError, OSError) as exc:
-            self._dead = True
-            try:
-                self._proc.wait(timeout=1.0)
-            except subprocess.TimeoutExpired:
-                pass
-            raise WorkerDied(f"worker process {self._proc.pid} ended (exit code {self._proc.returncode}; "
-                             f"{exc or type(exc).__name__})") from None
+            self._proc.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:
+            pass
+        return WorkerDied(f"worker process {self._proc.pid} ended (exit code {self._proc.returncode}; "
+                          f"{exc or type(exc).__name__})")
+
+    async def _arecv_exact(self, n: int) -> bytes:
+        assert self._sock is not None
+        loop = asyncio.get_running_loop()
+        buf = bytearray(n)
+        view = memoryview(buf)
+        got = 0
+        while got < n:
+            k = await loop.sock_recv_into(self._sock, view[got:])
+            if k == 0:
+                raise EOFError("the worker closed its socket")
+            got += k
+        return bytes(buf)
 
     async def call(self, cmds: list[Cmd]) -> list[Result]:
-        if self._proc is None:
+        if self._proc is None or self._sock is None:
             raise WorkerDied("worker process not started")
         if self._dead or self._proc.poll() is not None:
             self._dead = True
             raise WorkerDied(f"worker process {self._proc.pid} is not running (exit code {self._proc.returncode})")
-        return await asyncio.get_running_loop().run_in_executor(self._pool, self._roundtrip, cmds)
+        loop = asyncio.get_running_loop()
+        try:
+            await loop.sock_sendall(self._sock, _pack(cmds))
+            (n,) = _HEADER.unpack(await self._arecv_exact(_HEADER.size))
+            results: list[Result] = pickle.loads(await self._arecv_exact(n))
+            return results
+        except (EOFError, OSError) as exc:
+            raise self._died(exc) from None
+        except asyncio.CancelledError:
+            self._dead = True  # a reply may still come: this socket is out of step now
+            raise
 
     async def close(self) -> None:
-        proc, conn = self._proc, self._conn
-
-        def stop() -> None:
-            if conn is not None:
-                with contextlib.suppress(OSError):
-                    conn.send(None)
-            if proc is not None:
+        proc, sock = self._proc, self._sock
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.setblocking(True)
+                sock.settimeout(1.0)
+                if not self._dead:
+                    sock.sendall(_pack(None))
+        if proc is not None:
+            def stop() -> None:
                 for action in (None, proc.terminate, proc.kill):
                     if action is not None:
                         with contextlib.suppress(OSError):
                             action()
                     try:
                         proc.wait(timeout=3.0)
-                        break
+                        return
                     except subprocess.TimeoutExpired:
                         continue
-            if conn is not None:
-                conn.close()
 
-        await asyncio.get_running_loop().run_in_executor(self._pool, stop)
-        self._pool.shutdown(wait=False)
+            await asyncio.get_running_loop().run_in_executor(None, stop)
+        if sock is not None:
+            sock.close()
 
     @property
     def pid(self) -> int:
@@ -313,7 +357,7 @@ class ProcessWorker:
 
 def worker_entry(fd: int) -> None:
     """Entry point of a worker process started by :class:`ProcessWorker` (``fd``: its socket)."""
-    _worker_main(Connection(fd))
+    _worker_main(socket.socket(fileno=fd))
 
 
 def make_worker(kind: Literal["process", "thread"]) -> Worker:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import asyncio
 import builtins
+import collections
 import contextlib
 import functools
 import logging
@@ -244,8 +245,10 @@ class SessionManager:
         self._creating = 0
         self._closing = False
         self.loop: asyncio.AbstractEventLoop | None = None
-        #: measured by the worker loops: (wall time of a call [s], sessions stepped) per worker
+        #: measured by the worker loops: calls, busy_s (wall time in calls), max_call_s, per worker
         self.tick_stats: list[dict[str, float]] = []
+        #: event-loop lag [s]: how late a 20 ms sleep wakes up (the last ~1000 samples)
+        self.loop_lag: collections.deque[float] = collections.deque(maxlen=1000)
 
     # ------------------------------------------------------------------ life cycle
 
@@ -263,6 +266,7 @@ class SessionManager:
         self.tick_stats = [{"calls": 0.0, "busy_s": 0.0, "max_call_s": 0.0} for _ in range(n)]
         self._tasks = [asyncio.create_task(self._worker_loop(i), name=f"exoassist-worker-loop-{i}") for i in range(n)]
         self._tasks.append(asyncio.create_task(self._reaper(), name="exoassist-reaper"))
+        self._tasks.append(asyncio.create_task(self._lag_monitor(), name="exoassist-lag-monitor"))
         if self.config.default_session:
             from ..control import controller_names
 
@@ -633,6 +637,25 @@ class SessionManager:
             log.exception("cannot restart worker %d", wi)
             await asyncio.sleep(1.0)
         self._workers[wi] = w
+
+    async def _lag_monitor(self, period: float = 0.02) -> None:
+        loop = asyncio.get_running_loop()
+        while not self._closing:
+            t0 = loop.time()
+            await asyncio.sleep(period)
+            self.loop_lag.append(max(0.0, loop.time() - t0 - period))
+
+    def stats(self) -> dict[str, Any]:
+        """Engine counters (for GET /api/stats and benchmarks)."""
+        lag = np.asarray(self.loop_lag) if self.loop_lag else np.zeros(1)
+        return {
+            "sessions": len(self._sessions),
+            "listeners": sum(len(s.listeners) for s in self._sessions.values()),
+            "workers": [{"pid": w.pid, "sessions": len(self._by_worker[i]), **self.tick_stats[i]}
+                        for i, w in enumerate(self._workers)],
+            "loop_lag_ms": {"p50": 1e3 * float(np.percentile(lag, 50)), "p99": 1e3 * float(np.percentile(lag, 99)),
+                            "max": 1e3 * float(lag.max())},
+        }
 
     async def _reaper(self) -> None:
         timeout = self.config.idle_timeout

@@ -50,8 +50,21 @@ FloatArray = NDArray[np.float64]
 MAX_DEPTH = 8
 
 
+try:  # a C JSON encoder for numpy arrays, ~15x faster than json.dumps here (optional)
+    import orjson
+except ImportError:  # pragma: no cover - depends on the environment
+    orjson = None  # type: ignore[assignment]
+
+
 def encode_samples(run: int, k0: int, rows: FloatArray) -> str:
-    """One samples message (rows are finite; ``allow_nan=False`` would refuse otherwise)."""
+    """One samples message; ValueError if a value is not finite (nothing non-finite is ever sent)."""
+    if not np.all(np.isfinite(rows)):
+        raise ValueError("refusing to send a non-finite sample")
+    if orjson is not None:
+        data = dict(zip(COLUMNS, np.ascontiguousarray(rows.T, dtype=np.float64), strict=True))
+        text: str = orjson.dumps({"type": "samples", "run": int(run), "k0": int(k0), "data": data},
+                                 option=orjson.OPT_SERIALIZE_NUMPY).decode()
+        return text
     cols = ",".join(f'"{c}":{json.dumps(rows[:, i].tolist(), allow_nan=False)}' for i, c in enumerate(COLUMNS))
     return f'{{"type":"samples","run":{int(run)},"k0":{int(k0)},"data":{{{cols}}}}}'
 
@@ -141,13 +154,22 @@ def validation_message(exc: ValidationError) -> str:
 
 
 class Hub:
-    """Every open stream of this server (for limits and shutdown)."""
+    """Every open stream of this server (for limits and shutdown) and the shared encoders."""
 
     def __init__(self, config: ServiceConfig) -> None:
         self.config = config
         self.per_address = PerAddress(config.max_conn_per_ip)
         self.cache = EncodedCache()
         self.clients: set[StreamClient] = set()
+        self._state: tuple[SessionState | None, str] = (None, "")
+
+    def encode_state(self, state: SessionState) -> str:
+        """The state message, encoded once for every client that gets this same state."""
+        last, text = self._state
+        if last is not state:
+            text = encode_state(state)
+            self._state = (state, text)
+        return text
 
     async def close_all(self, code: int = 1001, reason: str = "server shutting down") -> None:
         for c in list(self.clients):
@@ -206,7 +228,7 @@ class StreamClient:
                 self.wake.clear()
                 if self.state is not None:
                     state, self.state = self.state, None
-                    await self._send(encode_state(state))
+                    await self._send(self.hub.encode_state(state))
                 while self.errors:
                     await self._send(encode_error(self.errors.popleft()))
                 await self._send_samples()
@@ -243,6 +265,9 @@ class StreamClient:
                 text = self.hub.cache.get(self.sid, b, self.k, k1)
             except FellBehind as exc:
                 self.close_with = (1008, f"client fell behind: {exc}")
+                return
+            except ValueError as exc:  # a non-finite sample: never sent
+                self.close_with = (1011, str(exc))
                 return
             await self._send(text)
             self.k = k1
