@@ -282,14 +282,15 @@ export class Controls {
       (x: unknown) => {
         settle();
         this.actions.fail(x instanceof Error ? x.message : String(x));
-        // Refused: show the server's settings again.
+        // Refused: show the server's settings again, in the focused input too.
         if (this.state) this.apply(this.state);
+        this.renderParams(true);
       },
     );
   }
 
   /** Inputs for the current controller's Config fields (from GET /api/controllers). */
-  private renderParams(): void {
+  private renderParams(force = false): void {
     const box = this.el.params;
     const name = this.state?.controller ?? this.el.controller.value;
     const info = this.controllers.find((c) => c.name === name);
@@ -304,7 +305,7 @@ export class Controls {
     }
     for (const f of fields) {
       const input = box.querySelector<HTMLInputElement | HTMLSelectElement>(`[data-param="${CSS.escape(f.name)}"]`);
-      if (!input || document.activeElement === input) continue;
+      if (!input || (document.activeElement === input && !force)) continue;
       const v = values[f.name] ?? f.default;
       if (input instanceof HTMLInputElement && input.type === "checkbox") input.checked = Boolean(v);
       else input.value = String(v);

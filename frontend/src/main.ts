@@ -129,6 +129,7 @@ class Dashboard {
       const on = wanted();
       toggle.textContent = on ? "Hide" : "Show";
       toggle.setAttribute("aria-pressed", String(on));
+      $("viewer-frame").classList.toggle("off", !on);
       if (!on) {
         frame.hidden = true;
         frame.removeAttribute("src");

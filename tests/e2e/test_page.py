@@ -159,7 +159,8 @@ def test_bad_input_is_refused_with_a_message_and_nothing_changes(server: Any, ne
     page.wait_for_function(f"Number(document.getElementById('alpha').value) === {before['alpha']}", timeout=3000)
 
 
-def test_own_session_pause_step_reset_and_csv(server: Any, new_page: Callable[..., Any]) -> None:
+def test_own_session_pause_step_reset_and_csv(server: Any, new_page: Callable[..., Any],
+                                              shot: Callable[..., Any]) -> None:
     page, errors = new_page()
     page.goto(f"{server.url}/")
     wait_live(page)
@@ -173,6 +174,20 @@ def test_own_session_pause_step_reset_and_csv(server: Any, new_page: Callable[..
     assert st["controller"] == "pid"
     wait_live(page)
     poll(lambda: number(page, "samples-received") > 20)
+
+    # A controller parameter, from the fields GET /api/controllers lists for pid.
+    page.click("#controller-params-box summary")
+    kp = page.locator("[data-param='kp']")
+    kp.fill("25")
+    kp.press("Enter")
+    poll(lambda: server.api("GET", f"/api/sessions/{sid}").json()["controller_params"]["kp"] == 25)
+    kp.fill("1e9")  # beyond the field's range: refused, named, unchanged
+    kp.press("Enter")
+    page.locator("#banner").wait_for(state="visible")
+    assert "kp" in page.locator("#banner").inner_text()
+    assert server.api("GET", f"/api/sessions/{sid}").json()["controller_params"]["kp"] == 25
+    poll(lambda: kp.input_value() == "25", timeout=2)  # the input shows the server's value again
+    shot(page, "controls-pid-params")
 
     # Pause: the simulation time stops; Step advances it by one control period.
     page.get_by_test_id("pause").click()
