@@ -183,8 +183,7 @@ def test_own_session_pause_step_reset_and_csv(server: Any, new_page: Callable[..
     poll(lambda: server.api("GET", f"/api/sessions/{sid}").json()["controller_params"]["kp"] == 25)
     kp.fill("1e9")  # beyond the field's range: refused, named, unchanged
     kp.press("Enter")
-    page.locator("#banner").wait_for(state="visible")
-    assert "kp" in page.locator("#banner").inner_text()
+    page.wait_for_function("document.getElementById('banner').textContent.includes('kp')")
     assert server.api("GET", f"/api/sessions/{sid}").json()["controller_params"]["kp"] == 25
     poll(lambda: kp.input_value() == "25", timeout=2)  # the input shows the server's value again
     shot(page, "controls-pid-params")
