@@ -45,6 +45,7 @@ class Dashboard {
   private bannerTimer: number | null = null;
   private viewer: string | null = null;
   private firstState = false;
+  private metricsTimer: number | null = null;
 
   constructor() {
     this.charts = new LiveCharts($("charts"), this.ring);
@@ -326,7 +327,16 @@ class Dashboard {
       $("sim-t").textContent = fmt(r.last("t"), 2);
     }
     const now = performance.now();
-    if (now - this.lastMetrics < 250) return;
+    if (now - this.lastMetrics < 250) {
+      // Throttled: make sure the last window is computed too (e.g. right before a pause).
+      if (this.metricsTimer === null) {
+        this.metricsTimer = window.setTimeout(() => {
+          this.metricsTimer = null;
+          this.charts.markDirty();
+        }, 260 - (now - this.lastMetrics));
+      }
+      return;
+    }
     this.lastMetrics = now;
     const m = metricsOfRing(r, start, end);
     $("m-rms").textContent = fmt(m.rmsError, 1);
