@@ -334,3 +334,67 @@ def test_sigterm_shuts_down_cleanly_and_flushes_runs(tmp_path: Path) -> None:
     samples = store.samples(runs[0]["id"])
     np.testing.assert_allclose(samples[:, 0], np.arange(samples.shape[0]) * T, atol=1e-9)
     assert math.isfinite(float(samples[-1, 0]))
+
+
+def test_idle_sessions_are_reaped_never_default_nor_watched() -> None:
+    import asyncio
+
+    import websockets
+
+    with live(idle_timeout=1.0) as s, s.client() as c:
+        idle = make(c)
+        watched = make(c)
+
+        async def watch() -> None:
+            async with websockets.connect(s.ws_url(watched)) as ws:
+                end = time.monotonic() + 3.5
+                while time.monotonic() < end:
+                    await asyncio.wait_for(ws.recv(), 5)
+
+        asyncio.run(watch())
+        ids = {x["id"] for x in c.get("/api/sessions").json()}
+        assert idle not in ids and watched in ids and "default" in ids
+        assert c.get(f"/api/sessions/{idle}").status_code == 404
+
+
+def test_a_dead_worker_fails_its_sessions_and_reset_recovers() -> None:
+    with live(workers=1) as s, s.client() as c:
+        sid = make(c)
+        pid = s.app.state.manager.worker_pids()[0]
+        os.kill(pid, signal.SIGKILL)
+        deadline = time.monotonic() + 10
+        while c.get(f"/api/sessions/{sid}").json()["status"] != "error":
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        st = c.get(f"/api/sessions/{sid}").json()
+        assert "worker process" in st["error"]
+        assert c.get("/api/sessions/default").json()["status"] == "error"
+        deadline = time.monotonic() + 30
+        while True:  # the worker is restarted; a reset rebuilds the simulation there
+            r = c.post(f"/api/sessions/{sid}/reset")
+            if r.status_code == 200:
+                break
+            assert r.status_code == 409 and time.monotonic() < deadline, r.text
+            time.sleep(0.2)
+        assert r.json()["status"] == "running" and s.app.state.manager.worker_pids()[0] != pid
+        time.sleep(0.3)
+        assert c.get(f"/api/sessions/{sid}").json()["t"] > 0.1
+
+
+def test_in_flight_requests_per_address_are_bounded() -> None:
+    import socket
+
+    with live(max_conn_per_ip=2) as s, s.client() as c:
+        held = []
+        for _ in range(2):  # two requests that never finish sending their body
+            sock = socket.create_connection(("127.0.0.1", s.port))
+            sock.sendall(b"PATCH /api/sessions/default HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                         b"Content-Length: 20\r\n\r\n{")
+            held.append(sock)
+        time.sleep(0.3)
+        r = c.get("/api/sessions/default")
+        assert r.status_code == 429 and "at once" in r.json()["message"]
+        for sock in held:
+            sock.close()
+        time.sleep(0.3)
+        assert c.get("/api/sessions/default").status_code == 200

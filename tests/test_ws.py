@@ -425,3 +425,36 @@ def test_connections_per_address_are_bounded() -> None:
 
         code, reason = run(go())
         assert code == 4429 and reason and "connections" in reason
+
+
+def test_pause_and_single_step_over_the_websocket(srv: LiveServer) -> None:
+    with srv.client() as c:
+        sid = c.post("/api/sessions", json={"controller": "none", "trajectory": "I", "alpha": 0.2}).json()["id"]
+
+    async def go() -> tuple[Collector, int]:
+        col = Collector()
+        async with websockets.connect(srv.ws_url(sid)) as ws:
+            rd = Reader(ws)
+            await asyncio.sleep(0.3)
+            await ws.send(json.dumps({"type": "patch", "data": {"paused": True}}))
+            await rd.wait_for(lambda m: m["type"] == "state" and m["data"]["paused"], 0)
+            await asyncio.sleep(0.3)  # anything in flight has arrived
+            n_before = len(rd.got)
+            for _ in range(3):
+                await ws.send(json.dumps({"type": "step"}))
+            await asyncio.sleep(0.5)
+            later = rd.got[n_before:]
+            await ws.close()
+            await rd.task
+        for _, m in rd.got:
+            if m["type"] == "samples":
+                col.add(m)
+            assert m["type"] != "error", m
+        return col, sum(len(m["data"]["t"]) for _, m in later if m["type"] == "samples")
+
+    col, stepped = run(go())
+    with srv.client() as c:
+        st = c.get(f"/api/sessions/{sid}").json()
+        c.delete(f"/api/sessions/{sid}")
+    assert stepped == 3  # exactly one sample per step, contiguous with what came before
+    assert st["paused"] and st["status"] == "paused" and st["t"] == pytest.approx(col.k * T)

@@ -117,7 +117,7 @@ async def _serve(args: argparse.Namespace, config: Any) -> int:
         from ..service import viewer3d  # type: ignore[attr-defined]
 
         try:
-            viewer3d.start_viewer(app.state.manager, args.viser_port, args.host, config.token)
+            viewer3d.start_viewer(app.state.manager, args.viser_port, host=args.host, token=config.token)
             viewer_started = True
             app.state.viser_port = args.viser_port  # GET /api/health tells the page where the 3D view is
         except OSError as exc:
