@@ -135,7 +135,7 @@ from exoassist.control.base import make_controller
 from exoassist.model.params import default_parameters
 from exoassist.model.trajectory import traj_III
 from exoassist.sim.simulation import Simulation, SimulationConfig
-sim = Simulation(SimulationConfig(default_parameters(), cast(Trajectory, traj_III()), alpha=0.5), make_controller("nmpc", CONFIG))
+sim = Simulation(SimulationConfig(default_parameters(), traj_III(), alpha=0.5), make_controller("nmpc", CONFIG))
 sim.setup(check_duration=1.0)
 sim.run(0.1)
 print(json.dumps({"fresh_setup_s": time.perf_counter() - t0, "compiled": sim.controller.stats().get("compiled")}))
