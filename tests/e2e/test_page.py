@@ -288,6 +288,18 @@ def test_3d_view_is_embedded_and_follows_the_page_session(server: Any, new_page:
     view = page.frame_locator("#viewer")
     view.get_by_text("default - running").first.wait_for(timeout=30_000)
 
+    # A change made in viser (its alpha slider, the one on [0, 1]) shows on the page's control.
+    sliders = view.get_by_role("slider")
+    alpha = next(sliders.nth(i) for i in range(sliders.count()) if sliders.nth(i).get_attribute("aria-valuemax") == "1")
+    page.evaluate("document.getElementById('alpha').value = '0.5'")
+    alpha.focus()
+    sent = time.monotonic()
+    page.keyboard.press("Home")
+    page.wait_for_function("document.getElementById('alpha').value === '0'", timeout=10_000)
+    print(f"viser slider -> page control: {1000 * (time.monotonic() - sent):.0f} ms (incl. the key press)")
+    assert server.api("GET", "/api/sessions/default").json()["alpha"] == 0.0
+    server.api("PATCH", "/api/sessions/default", json={"alpha": 0.5})
+
     # A session of one's own: the page hands it to viser (cookie) and reloads the view on it.
     page.click("#session-new")
     page.wait_for_function("location.hash.startsWith('#session=')")
