@@ -42,6 +42,19 @@ def poll(f: Callable[[], Any], timeout: float = 10.0, every: float = 0.05) -> An
         time.sleep(every)
 
 
+def settled(page: Any, testid: str, quiet_ms: int = 600, timeout: float = 10.0) -> float:
+    """The number shown once it has not changed for quiet_ms."""
+    deadline = time.monotonic() + timeout
+    last = number(page, testid)
+    while time.monotonic() < deadline:
+        page.wait_for_timeout(quiet_ms)
+        now = number(page, testid)
+        if now == last:
+            return now
+        last = now
+    raise AssertionError(f"{testid} still changing after {timeout} s")
+
+
 def readings(page: Any, testid: str, n: int = 8, every_ms: int = 120) -> list[float]:
     out = []
     for _ in range(n):
@@ -195,10 +208,13 @@ def test_own_session_pause_step_reset_and_csv(server: Any, new_page: Callable[..
     t_paused = server.api("GET", f"/api/sessions/{sid}").json()["t"]
     page.wait_for_timeout(400)
     assert server.api("GET", f"/api/sessions/{sid}").json()["t"] == t_paused
-    n = number(page, "samples-received")
+    # (samples computed before the pause may still be on their way: wait until the count settles)
+    n = settled(page, "samples-received")
     page.click("#step")
     poll(lambda: number(page, "samples-received") == n + 1, timeout=5)
     assert server.api("GET", f"/api/sessions/{sid}").json()["t"] > t_paused
+    page.wait_for_timeout(600)
+    assert number(page, "samples-received") == n + 1  # exactly one control period
 
     # Reset starts a new run: the page clears its buffers and follows the new run.
     run = server.api("GET", f"/api/sessions/{sid}").json()["run"]
