@@ -24,7 +24,7 @@ $(VENV)/.installed: requirements.lock pyproject.toml
 
 frontend: frontend/dist/index.html
 
-frontend/dist/index.html: frontend/package.json frontend/package-lock.json $(shell find frontend/src frontend/index.html -type f 2>/dev/null)
+frontend/dist/index.html: frontend/package.json frontend/package-lock.json $(wildcard frontend/*.ts frontend/tsconfig*.json) $(shell find frontend/src frontend/scripts frontend/index.html -type f 2>/dev/null)
 	cd frontend && npm ci --no-audit --no-fund --loglevel=error && npm run build
 
 chromium:
