@@ -76,7 +76,8 @@ class Result:
     error: str | None = None
     field: str | None = None
     fatal: bool = False
-    compute_s: float = 0.0
+    compute_s: float = 0.0  # wall time the worker spent on the command [s]
+    cpu_s: float = 0.0  # CPU time of it [s] (less than compute_s when the OS ran something else)
 
 
 def _events(sim: Simulation) -> dict[str, float]:
@@ -103,6 +104,7 @@ class WorkerCore:
 
     def _one(self, c: Cmd) -> Result:
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         try:
             res = self._dispatch(c)
         except SpecError as exc:
@@ -111,6 +113,7 @@ class WorkerCore:
             res = Result(ok=False, error=f"{type(exc).__name__}: {exc}", field=None)
             traceback.print_exc()
         res.compute_s = time.perf_counter() - t0
+        res.cpu_s = time.thread_time() - c0
         return res
 
     def _dispatch(self, c: Cmd) -> Result:

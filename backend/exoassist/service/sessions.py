@@ -245,7 +245,8 @@ class SessionManager:
         self._creating = 0
         self._closing = False
         self.loop: asyncio.AbstractEventLoop | None = None
-        #: measured by the worker loops: calls, busy_s (wall time in calls), max_call_s, per worker
+        #: measured by the worker loops, per worker: calls, busy_s (wall time in calls), compute_s (time
+        #: the worker spent on the commands), max_call_s, max_compute_s, calls_over_100ms
         self.tick_stats: list[dict[str, float]] = []
         #: event-loop lag [s]: how late a 20 ms sleep wakes up (the last ~1000 samples)
         self.loop_lag: collections.deque[float] = collections.deque(maxlen=1000)
@@ -263,7 +264,8 @@ class SessionManager:
             await asyncio.gather(*(w.call([Cmd("warmup", alpha=self.config.control_period)]) for w in self._workers))
         self._by_worker = [{} for _ in range(n)]
         self._wake = [asyncio.Event() for _ in range(n)]
-        self.tick_stats = [{"calls": 0.0, "busy_s": 0.0, "max_call_s": 0.0} for _ in range(n)]
+        self.tick_stats = [{"calls": 0.0, "busy_s": 0.0, "compute_s": 0.0, "max_call_s": 0.0, "max_compute_s": 0.0,
+                            "cpu_s": 0.0, "max_cpu_s": 0.0, "calls_over_100ms": 0.0} for _ in range(n)]
         self._tasks = [asyncio.create_task(self._worker_loop(i), name=f"exoassist-worker-loop-{i}") for i in range(n)]
         self._tasks.append(asyncio.create_task(self._reaper(), name="exoassist-reaper"))
         self._tasks.append(asyncio.create_task(self._lag_monitor(), name="exoassist-lag-monitor"))
@@ -575,11 +577,15 @@ class SessionManager:
             sinks: builtins.list[tuple[Session, Callable[[Result], None], asyncio.Future[Result] | None]] = []
             for s in list(self._by_worker[wi].values()):
                 if s.pending:
+                    new_run = False
                     for p in s.pending:
                         cmds.append(p.cmd)
                         sinks.append((s, p.on_result, p.future))
+                        new_run = new_run or p.cmd.kind in ("build", "reset", "remove")
                     s.pending = []
-                    continue  # the commands change what the next steps mean: step after them
+                    if new_run:
+                        continue  # the sample count restarts if it succeeds: step from the next tick
+                    # alpha / controller changes apply first; the due steps follow in this same call
                 if s.status != "running" or s.settings.paused or s.id not in self._sessions:
                     continue
                 n = self._due_steps(s, dt)
@@ -602,9 +608,16 @@ class SessionManager:
                             fut.set_exception(Conflict(f"internal error: {exc}"))
                     continue
                 elapsed = loop.time() - t0
+                compute = sum(r.compute_s for r in results)
+                cpu = sum(r.cpu_s for r in results)
+                stats["cpu_s"] += cpu
+                stats["max_cpu_s"] = max(stats["max_cpu_s"], cpu)
                 stats["calls"] += 1
                 stats["busy_s"] += elapsed
+                stats["compute_s"] += compute
                 stats["max_call_s"] = max(stats["max_call_s"], elapsed)
+                stats["max_compute_s"] = max(stats["max_compute_s"], compute)
+                stats["calls_over_100ms"] += elapsed > 0.1
                 for (s, on_result, fut), res in zip(sinks, results, strict=True):
                     try:
                         on_result(res)
