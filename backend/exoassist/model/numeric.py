@@ -6,6 +6,7 @@ numbers: each Function is built once (SX) and cached.
 
 from __future__ import annotations
 
+import threading
 from functools import cache
 
 import casadi as ca
@@ -13,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import equations as eq
+from .compiled import FastFunction, compile_function
 from .params import PARAM_NAMES, Parameters
 from .trajectory import Trajectory, TrajectoryError
 
@@ -79,12 +81,35 @@ def reference_function() -> ca.Function:
     )
 
 
+#: Angles evaluated per call of the (compiled) mapped geometry Function.
+_GEOMETRY_CHUNK = 4096
+_geometry_lock = threading.Lock()
+
+
+@cache
+def _geometry_chunk() -> FastFunction:
+    """geometry_function mapped over _GEOMETRY_CHUNK angles, compiled once (cached on disk)."""
+    return compile_function(geometry_function().map("geometry_map", "serial", _GEOMETRY_CHUNK, [1], []))
+
+
 def evaluate_geometry(phi: NDArray[np.float64], params: Parameters) -> dict[str, NDArray[np.float64]]:
     """Eqs. (6)-(8), (11) on an array of angles; returns arrays keyed like geometry_function."""
-    phi = np.atleast_1d(np.asarray(phi, dtype=float))
-    f = geometry_function().map(phi.size)
-    res = f(phi.reshape(1, -1), np.asarray(params.vector()))
-    return {k: np.asarray(v).ravel() for k, v in zip(("L_s", "dL_s", "cos_psi", "arm"), res, strict=True)}
+    phi = np.atleast_1d(np.asarray(phi, dtype=float)).ravel()
+    n = phi.size
+    out = {k: np.empty(n) for k in ("L_s", "dL_s", "cos_psi", "arm")}
+    with _geometry_lock:
+        f = _geometry_chunk()
+        f.input("p")[:] = param_vector(params)
+        angles = f.input("phi")
+        for start in range(0, n, _GEOMETRY_CHUNK):
+            part = phi[start : start + _GEOMETRY_CHUNK]
+            angles[: part.size] = part
+            angles[part.size :] = part[-1]
+            if f.call() != 0:
+                raise RuntimeError("geometry evaluation failed")
+            for key in out:
+                out[key][start : start + part.size] = f.output(key)[: part.size]
+    return out
 
 
 #: Smallest |moment arm| [m] (d_2 cos phi cos psi) a trajectory may reach.
