@@ -355,9 +355,14 @@ class SessionManager:
                 cmd = {"build": Cmd("build", sid, spec), "controller": Cmd("controller", sid, spec),
                        "alpha": Cmd("alpha", sid, alpha=new.alpha)}[mode]
 
+                applied: list[SessionState] = []
+
                 def apply(res: Result) -> None:
                     if res.ok:
                         self._apply_settings(s, new, new_run=mode == "build", events=res.events)
+                        # t here is the first sample with the new settings (the due steps that
+                        # follow in the same worker call come after it)
+                        applied.append(s.state(self.config.control_period))
 
                 res = await self._submit(s, cmd, apply)
                 if not res.ok:
@@ -365,6 +370,8 @@ class SessionManager:
                         self._fail(s, res.error or "failed")
                         raise Conflict(f"the session's simulation is gone ({res.error}); reset it")
                     raise SettingsError(res.field or "controller", res.error or "refused")
+                if applied:
+                    return applied[0]
             elif new != s.settings:
                 self._apply_settings(s, new, new_run=False, events=None)
             return s.state(self.config.control_period)
