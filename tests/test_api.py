@@ -398,3 +398,15 @@ def test_in_flight_requests_per_address_are_bounded() -> None:
             sock.close()
         time.sleep(0.3)
         assert c.get("/api/sessions/default").status_code == 200
+
+
+def test_a_second_server_on_the_same_data_directory_refuses_to_start(tmp_path: Path) -> None:
+    from exoassist.service.store import RunStore
+
+    with RunStore(tmp_path):  # holds the recording lock, as a running server does
+        env = {**os.environ, "EXOASSIST_DATA": str(tmp_path)}
+        env.pop("EXOASSIST_TOKEN", None)
+        proc = subprocess.run([str(Path(sys.executable).with_name("exoassist")), "serve", "--port", str(free_port()),
+                               "--no-viser"], env=env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].startswith("exoassist serve: error: EXOASSIST_DATA: cannot record")

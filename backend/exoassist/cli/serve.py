@@ -93,7 +93,15 @@ async def _serve(args: argparse.Namespace, config: Any) -> int:
 
     from ..service.app import create_app
 
-    app = create_app(config, record=not args.no_record)
+    store = None
+    if not args.no_record and config.data_dir is not None:
+        from ..service.store import RunStore, StoreError
+
+        try:
+            store = RunStore(config.data_dir)
+        except (StoreError, OSError) as exc:
+            raise CliError(f"EXOASSIST_DATA: cannot record runs: {exc} (choose another directory or --no-record)") from None
+    app = create_app(config, record=not args.no_record, store=store)
     uconfig = uvicorn.Config(
         app, host=args.host, port=args.port, log_level=args.log_level, ws="websockets-sansio",
         ws_max_size=config.max_ws_message, ws_ping_interval=20.0, ws_ping_timeout=20.0,

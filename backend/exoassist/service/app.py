@@ -64,14 +64,16 @@ def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
 
 
 def create_app(config: ServiceConfig | None = None, *, frontend_dir: Path | None = None,
-               record: bool = True) -> FastAPI:
-    """The service.  ``record``: keep runs in the SQLite store under ``config.data_dir``."""
+               record: bool = True, store: Any = None) -> FastAPI:
+    """The service.  ``record``: keep runs in the SQLite store under ``config.data_dir`` (opened
+    at start-up), or in ``store`` (an open RunStore, closed at shutdown)."""
     config = config or ServiceConfig.from_env()
+    given_store = store
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        store = None
-        if record and config.data_dir is not None:
+        store = given_store
+        if store is None and record and config.data_dir is not None:
             from .store import RunStore
 
             store = RunStore(config.data_dir)
