@@ -359,3 +359,30 @@ def test_diverging_simulation_stops_only_its_session(monkeypatch: pytest.MonkeyP
         assert c.post(f"/api/sessions/{bad}/step").status_code == 409
         r = c.post(f"/api/sessions/{bad}/reset")
         assert r.status_code == 200 and r.json()["status"] == "running" and r.json()["error"] is None
+
+
+def test_a_hung_worker_is_replaced_and_its_sessions_fail_cleanly(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A controller that hangs (here: 3 s in one step) past worker_timeout: the worker is replaced,
+    its sessions show the error, a reset brings them back."""
+    real = PassiveController.make_step
+    hung = {"done": False}
+
+    def hanging(self: PassiveController, obs: Any) -> float:
+        if obs.t >= 0.2 and not hung["done"]:
+            hung["done"] = True
+            time.sleep(3.0)
+        return real(self, obs)
+
+    monkeypatch.setattr(PassiveController, "make_step", hanging)
+    with live(workers=0, default_session=False, worker_timeout=1.0) as s, s.client() as c:
+        sid = c.post("/api/sessions", json={"controller": "none", "trajectory": "I", "alpha": 0.5}).json()["id"]
+        deadline = time.monotonic() + 10
+        while (st := c.get(f"/api/sessions/{sid}").json())["status"] != "error":
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert "did not answer within 1 s" in st["error"]
+        time.sleep(2.5)  # the stuck step ends
+        r = c.post(f"/api/sessions/{sid}/reset")
+        assert r.status_code == 200 and r.json()["status"] == "running"
+        time.sleep(0.4)
+        assert c.get(f"/api/sessions/{sid}").json()["t"] > 0.2

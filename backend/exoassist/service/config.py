@@ -38,7 +38,9 @@ class ServiceConfig:
     for this long is disconnected; allowed_origins: extra websocket origins besides the
     server's own; data_dir: where recorded runs go (None = not recorded); default_session:
     create ``default`` at start-up; warmup: build every controller once in each worker at
-    start-up (so creating a session later does not stall the worker's other sessions).
+    start-up (so creating a session later does not stall the worker's other sessions);
+    worker_timeout [s]: a worker that does not answer one tick's commands for this long (a hung
+    solver) is stopped and started again, its sessions marked as failed.
     """
 
     token: str | None = None
@@ -58,6 +60,7 @@ class ServiceConfig:
     data_dir: Path | None = None
     default_session: bool = True
     warmup: bool = True
+    worker_timeout: float = 30.0
 
     def __post_init__(self) -> None:
         if self.token is not None and (not self.token or len(self.token) > 1024 or not self.token.isprintable()):
@@ -70,7 +73,8 @@ class ServiceConfig:
                 raise ConfigError(f"{name}: must be an integer in [{lo}, {hi}], got {v!r}")
         floats: dict[str, tuple[float, float]] = {
             "idle_timeout": (1.0, 1e7), "tick": (0.005, 1 / 30), "control_period": (1e-3, 0.1),
-            "backlog": (1.0, 3600.0), "ws_msg_rate": (0.1, 1e6), "send_timeout": (0.1, 3600.0)}
+            "backlog": (1.0, 3600.0), "worker_timeout": (0.5, 3600.0), "ws_msg_rate": (0.1, 1e6),
+            "send_timeout": (0.1, 3600.0)}
         for name, (flo, fhi) in floats.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not flo <= v <= fhi:

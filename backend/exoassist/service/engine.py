@@ -205,7 +205,9 @@ class ThreadWorker:
         return await asyncio.get_running_loop().run_in_executor(self._pool, self.core.handle, cmds)
 
     async def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        # waited for in another thread: a step that hangs must not block the event loop
+        pool = self._pool
+        await asyncio.get_running_loop().run_in_executor(None, lambda: pool.shutdown(wait=True, cancel_futures=True))
 
     @property
     def pid(self) -> int:

@@ -602,9 +602,13 @@ class SessionManager:
                     sinks.append((s, functools.partial(self._take_rows, s), None))
             if cmds:
                 try:
-                    results = await self._workers[wi].call(cmds)
+                    results = await asyncio.wait_for(self._workers[wi].call(cmds), self.config.worker_timeout)
                 except WorkerDied as exc:
                     await self._worker_died(wi, str(exc), sinks)
+                    continue
+                except TimeoutError:  # a hung solver: the worker is killed and started again
+                    await self._worker_died(wi, f"worker process {self._workers[wi].pid} did not answer within "
+                                                f"{self.config.worker_timeout:g} s and was stopped", sinks)
                     continue
                 except asyncio.CancelledError:
                     raise
