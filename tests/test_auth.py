@@ -185,3 +185,20 @@ def test_non_loopback_serve_without_token_refuses_to_start(host: str) -> None:
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and f"--host {host}" in lines[0] and "EXOASSIST_TOKEN" in lines[0], proc.stderr
+
+
+@pytest.mark.parametrize(("env", "args", "named"), [
+    ({"EXOASSIST_MAX_SESSIONS": "0"}, [], "EXOASSIST_MAX_SESSIONS"),
+    ({"EXOASSIST_IDLE_TIMEOUT": "soon"}, [], "EXOASSIST_IDLE_TIMEOUT"),
+    ({"EXOASSIST_WORKERS": "999"}, [], "EXOASSIST_WORKERS"),
+    ({}, ["--workers", "-1"], "--workers"),
+    ({}, ["--port", "70000"], "--port"),
+    ({}, ["--port", "8000", "--viser-port", "8000"], "--viser-port"),
+])
+def test_bad_serve_settings_refused_naming_them(env: dict[str, str], args: list[str], named: str) -> None:
+    full = {k: v for k, v in os.environ.items() if k != "EXOASSIST_TOKEN"} | env
+    proc = subprocess.run([str(Path(sys.executable).with_name("exoassist")), "serve", *args], env=full,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and named in lines[0], proc.stderr

@@ -42,6 +42,16 @@ def _port(text: str) -> int:
     return v
 
 
+def _workers(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if not 0 <= v <= 64:
+        raise argparse.ArgumentTypeError(f"must lie in [0, 64], got {v}")
+    return v
+
+
 def register(subparsers: Any) -> None:
     p = common.add_command(subparsers, "serve", help="serve the live dashboard and the 3D view",
                            description=DESCRIPTION)
@@ -50,7 +60,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--viser-port", type=_port, default=8080, help="port of the viser 3D view (default 8080)")
     p.add_argument("--no-viser", action="store_true", help="do not start the 3D view")
     p.add_argument("--no-record", action="store_true", help="do not record runs (EXOASSIST_DATA)")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
+    p.add_argument("--workers", type=_workers, default=None, metavar="N",
                    help="stepping processes (0 = a thread of the server; default one per core)")
     p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     p.set_defaults(func=main)

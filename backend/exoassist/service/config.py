@@ -19,6 +19,10 @@ from pathlib import Path
 MAX_MESSAGE_BYTES = 64 * 1024
 
 
+_ENV_OF = {"max_sessions": "EXOASSIST_MAX_SESSIONS", "idle_timeout": "EXOASSIST_IDLE_TIMEOUT",
+           "workers": "EXOASSIST_WORKERS", "max_conn_per_ip": "EXOASSIST_MAX_CONN_PER_IP"}
+
+
 class ConfigError(ValueError):
     """A bad service setting; the message names it."""
 
@@ -113,4 +117,11 @@ class ServiceConfig:
             kw["allowed_origins"] = tuple(o.strip().rstrip("/") for o in origins.split(",") if o.strip())
         kw["data_dir"] = Path(env.get("EXOASSIST_DATA") or "data")
         kw.update(overrides)
-        return cls(**kw)  # type: ignore[arg-type]
+        try:
+            return cls(**kw)  # type: ignore[arg-type]
+        except ConfigError as exc:  # name the variable the bad value came from
+            field_name = str(exc).split(":", 1)[0]
+            env_var = _ENV_OF.get(field_name)
+            if env_var is not None and field_name not in overrides:
+                raise ConfigError(f"{env_var}{str(exc)[len(field_name):]}") from None
+            raise
