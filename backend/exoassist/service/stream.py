@@ -102,26 +102,17 @@ class EncodedCache:
         return text
 
 
-def _depth(text: str) -> int:
-    """Deepest bracket nesting of a JSON text (strings skipped), without parsing it."""
-    depth = best = 0
-    in_str = esc = False
-    for ch in text:
-        if in_str:
-            if esc:
-                esc = False
-            elif ch == "\\":
-                esc = True
-            elif ch == '"':
-                in_str = False
-        elif ch == '"':
-            in_str = True
-        elif ch in "[{":
-            depth += 1
-            best = max(best, depth)
-        elif ch in "]}":
-            depth -= 1
-    return best
+#: Most JSON objects and arrays in one client message (a valid one has a handful).
+MAX_CONTAINERS = 256
+
+
+def _depth(value: Any, level: int = 1) -> int:
+    """Nesting depth of a parsed JSON value (containers are few: see MAX_CONTAINERS)."""
+    if isinstance(value, dict):
+        return max((_depth(v, level + 1) for v in value.values()), default=level)
+    if isinstance(value, list):
+        return max((_depth(v, level + 1) for v in value), default=level)
+    return level - 1
 
 
 def _no_constants(name: str) -> Any:
@@ -130,12 +121,18 @@ def _no_constants(name: str) -> Any:
 
 def parse_client_message(text: str) -> PatchMessage | ResetMessage | Any:
     """Validate one client message; ValueError with a clear reason."""
-    if _depth(text) > MAX_DEPTH:
-        raise ValueError(f"JSON nested deeper than {MAX_DEPTH} levels")
+    # Cheap bounds first (C-speed counts), so no message costs more than a quick parse.
+    if text.count("{") + text.count("[") > MAX_CONTAINERS:
+        raise ValueError(f"JSON nested deeper than {MAX_DEPTH} levels or with more than {MAX_CONTAINERS} "
+                         "objects and arrays")
     try:
         raw = json.loads(text, parse_constant=_no_constants)
+    except RecursionError:
+        raise ValueError(f"JSON nested deeper than {MAX_DEPTH} levels") from None
     except ValueError as exc:
         raise ValueError(f"malformed JSON: {exc}") from None
+    if _depth(raw) > MAX_DEPTH:
+        raise ValueError(f"JSON nested deeper than {MAX_DEPTH} levels")
     try:
         return CLIENT_MESSAGE.validate_python(raw)
     except ValidationError as exc:
@@ -298,7 +295,7 @@ async def session_stream(ws: WebSocket, sid: str) -> None:
         manager.subscribe(sid, client)
         client.writer = asyncio.create_task(client.write_loop(), name=f"ws-writer-{sid}")
         await _read_loop(ws, client, config, manager, sid)
-    except (WebSocketDisconnect, SessionNotFound, ConnectionError):
+    except (WebSocketDisconnect, SessionNotFound, ConnectionError, RuntimeError):  # gone, or closed under us
         pass
     finally:
         hub.per_address.release(addr)
