@@ -5,7 +5,7 @@ This module holds the one choice of how solver work leaves the event loop.  A
 assigned to it and executes lists of :class:`Cmd` in order.  It runs either
 
 * in a worker **process** (:class:`ProcessWorker`, the default: one per core, so stepping
-  many NMPC sessions is not serialized by the GIL), talking over a pipe, or
+  many NMPC sessions is not serialized by the GIL), talking over a socket pair, or
 * in a **thread** of the server process (:class:`ThreadWorker`, ``workers = 0``: cheap to
   start, for tests and tiny deployments).
 
