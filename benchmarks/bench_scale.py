@@ -20,6 +20,14 @@ Reported per client and overall:
 The clients run in this process and parse only the message head and the row count (no full
 JSON decode), so they take little CPU; they still share the machine with the server.  The
 machine may be shared with other work: ``uptime`` is printed; rerun when the load is low.
+
+Measured 2026-12-14 on the 2-core development machine, default settings (2 worker processes,
+recording on, NMPC, 25 ms ticks), 30 sessions + 60 viewers for 70 s, load average 0.3 before:
+pace 1.000 for every client, p99 gap 32 ms (worst client), longest single gap 107 ms, no gap or
+repeat in any stream; CPU: server 23 %, workers 22 % + 21 %, these clients 13 %; memory
+1.75 MiB per session (resident memory of server + workers, 60 s ring full).  With other work
+on the machine (load average ~3): pace >= 0.99, p99 gaps 55-100 ms, the stalls being the OS
+running other processes (the workers' CPU time per call stayed <= 20 ms).
 """
 
 from __future__ import annotations
