@@ -12,6 +12,7 @@ import socket
 import threading
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -84,6 +85,13 @@ def live(**kw: Any) -> Iterator[LiveServer]:
     record = bool(kw.pop("record", False))
     with LiveServer(small_config(**kw), record=record) as srv:
         yield srv
+
+
+def arun(coro: Any) -> Any:
+    """``asyncio.run(coro)`` in a thread of its own, so it works even when the calling thread
+    already runs an event loop (e.g. Playwright's sync API, left running by other tests)."""
+    with ThreadPoolExecutor(max_workers=1) as ex:
+        return ex.submit(asyncio.run, coro).result()
 
 
 async def recv_json(ws: Any, timeout: float = 10.0) -> dict[str, Any]:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from _live_server import LiveServer, free_port, live
+from _live_server import LiveServer, arun, free_port, live
 from exoassist.control import controller_names
 from exoassist.service.schema import WIRE_MODELS, wire_json_schema
 from exoassist.sim.columns import COLUMNS
@@ -351,7 +351,7 @@ def test_idle_sessions_are_reaped_never_default_nor_watched() -> None:
                 while time.monotonic() < end:
                     await asyncio.wait_for(ws.recv(), 5)
 
-        asyncio.run(watch())
+        arun(watch())
         ids = {x["id"] for x in c.get("/api/sessions").json()}
         assert idle not in ids and watched in ids and "default" in ids
         assert c.get(f"/api/sessions/{idle}").status_code == 404

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import json
 import os
 import subprocess
@@ -14,7 +13,7 @@ from typing import Any
 import pytest
 import websockets
 
-from _live_server import LiveServer, live, next_of, recv_json
+from _live_server import LiveServer, arun, live, next_of, recv_json
 from exoassist.service.auth import bearer_token, is_loopback, origin_allowed, token_matches
 from exoassist.service.config import ConfigError, ServiceConfig
 
@@ -75,7 +74,7 @@ def test_watching_needs_no_token(srv: LiveServer) -> None:
         async with websockets.connect(srv.ws_url()) as ws:
             return await next_of(ws, "samples")
 
-    assert asyncio.run(go())["type"] == "samples"
+    assert arun(go())["type"] == "samples"
 
 
 def test_the_right_token_changes(srv: LiveServer) -> None:
@@ -113,7 +112,7 @@ def test_websocket_changes_need_the_token(srv: LiveServer) -> None:
                     break
             return errors, alpha0, m["data"]["alpha"]
 
-    errors, alpha0, alpha1 = asyncio.run(go())
+    errors, alpha0, alpha1 = arun(go())
     assert all("401" in e for e in errors), errors
     assert alpha0 != 0.11 and alpha1 == 0.12
     with srv.client() as c:
@@ -131,7 +130,7 @@ def test_websocket_handshake_authorization_header_counts(srv: LiveServer) -> Non
                 if m["type"] == "state" and m["data"]["alpha"] == 0.33:
                     return float(m["data"]["alpha"])
 
-    assert asyncio.run(go()) == 0.33
+    assert arun(go()) == 0.33
 
 
 def test_foreign_origin_refused_own_origin_accepted(srv: LiveServer) -> None:
@@ -142,10 +141,10 @@ def test_foreign_origin_refused_own_origin_accepted(srv: LiveServer) -> None:
         except websockets.InvalidStatus as exc:
             return f"refused {exc.response.status_code}"
 
-    assert asyncio.run(connect("http://evil.example")) == "refused 403"
-    assert asyncio.run(connect(f"http://127.0.0.1:{srv.port + 1}")) == "refused 403"
-    assert asyncio.run(connect("null")) == "refused 403"
-    assert asyncio.run(connect(f"http://127.0.0.1:{srv.port}")) == "state"
+    assert arun(connect("http://evil.example")) == "refused 403"
+    assert arun(connect(f"http://127.0.0.1:{srv.port + 1}")) == "refused 403"
+    assert arun(connect("null")) == "refused 403"
+    assert arun(connect(f"http://127.0.0.1:{srv.port}")) == "state"
 
 
 def test_origin_rules() -> None:

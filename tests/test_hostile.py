@@ -28,7 +28,7 @@ import websockets
 import websockets.sync.client as wsync
 from hypothesis import HealthCheck, given, settings
 
-from _live_server import LiveServer, live, next_of, recv_json, small_config
+from _live_server import LiveServer, arun, live, next_of, recv_json, small_config
 from exoassist.control.passive import PassiveController
 from exoassist.service.app import create_app
 from exoassist.sim.columns import COLUMNS
@@ -293,11 +293,11 @@ def test_connect_disconnect_churn_leaks_nothing(srv: LiveServer) -> None:
             time.sleep(0.1)
         return False
 
-    asyncio.run(churn(30))  # warm up allocations
+    arun(churn(30))  # warm up allocations
     assert settled(10**9)
     base_tasks = srv.call(tasks())
     rss0 = _rss_kib()
-    asyncio.run(churn(200))
+    arun(churn(200))
     assert settled(base_tasks), (len(hub.clients), _listeners(manager), srv.call(tasks()), base, base_tasks)
     grown = (_rss_kib() - rss0) / 1024
     assert grown < 40, f"memory grew by {grown:.1f} MiB over 200 connections"
@@ -348,7 +348,7 @@ def test_diverging_simulation_stops_only_its_session(monkeypatch: pytest.MonkeyP
             assert error is not None
             return error, n_rows
 
-        state, n_rows = asyncio.run(watch())
+        state, n_rows = arun(watch())
         assert "diverged" in state["error"] and "F_m" in state["error"]
         assert n_rows == round(0.3 / 0.005)  # every finite sample, none after
         g0 = c.get(f"/api/sessions/{good}").json()

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import websockets
 
-from _live_server import LiveServer, live, next_of, recv_json
+from _live_server import LiveServer, arun, live, next_of, recv_json
 from exoassist.control import controller_names
 from exoassist.model.numeric import evaluate_geometry
 from exoassist.model.params import default_parameters
@@ -30,7 +30,7 @@ def srv() -> Iterator[LiveServer]:
 
 
 def run(coro: Any) -> Any:
-    return asyncio.run(coro)
+    return arun(coro)
 
 
 class Collector:
@@ -285,6 +285,7 @@ def test_bad_client_messages_get_errors_and_change_nothing(srv: LiveServer) -> N
     with srv.client() as c:
         before = c.get("/api/sessions/default").json()
         errors, _col = run(go())
+        time.sleep(0.1)  # a few stepping ticks
         after = c.get("/api/sessions/default").json()
     assert all(errors), errors
     assert any("alpha" in e for e in errors) and any("zzz" in e for e in errors)
