@@ -148,14 +148,19 @@ def serve(frontend_dist: Path, tmp_path_factory: pytest.TempPathFactory) -> Iter
         srv.stop()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    if not CHROMIUM.exists():
-        pytest.skip("/usr/bin/chromium missing (apt-get install -y chromium)")
+    """Headless Debian chromium, per module: playwright's sync API runs an event loop in this
+    thread while it lives, so it must be gone before the asyncio-based tests run."""
+    missing = None if CHROMIUM.exists() else "/usr/bin/chromium missing (apt-get install -y chromium)"
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
-        pytest.skip("python playwright not installed")
+        missing = "python playwright not installed"
+    if missing:
+        if os.environ.get("CI"):
+            pytest.fail(f"{missing}: CI must run the browser tests")
+        pytest.skip(missing)
     with sync_playwright() as p:
         b = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
         yield b
