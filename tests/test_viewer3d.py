@@ -549,6 +549,47 @@ def test_session_from_the_page_cookie(viewer_factory: Any) -> None:
         d.close()
 
 
+def test_cookie_access_from_handshake_headers() -> None:
+    """cookie_access: the token cookie in either form, the session percent-decoded; a missing or
+    malformed Cookie header grants nothing and asks for the default session."""
+    from urllib.parse import quote
+
+    from exoassist.service.viewer3d_source import cookie_access
+
+    assert cookie_access({"Cookie": f"exoassist_token={quote(TOKEN)}; exoassist_session=a%20b"}, TOKEN,
+                         DEFAULT_SESSION) == (True, "a b")
+    assert cookie_access({"Cookie": f"exoassist_token={quote('t/k=1', safe='')}"}, "t/k=1", "d") == (True, "d")
+    assert cookie_access({"Cookie": "exoassist_token=nope"}, TOKEN, "d") == (False, "d")
+    assert cookie_access({"Cookie": 'exoassist_token="unterminated'}, TOKEN, "d") == (False, "d")
+    assert cookie_access(None, TOKEN, "d") == (False, "d")
+    assert cookie_access(None, None, "d") == (True, "d")
+
+
+def test_panel_starts_minimized_and_narrow(viewer_factory: Any) -> None:
+    """The control panel is sent minimized (to every client, late joiners too) and narrow, so
+    the linkage stays visible in the page's iframe; minimize_panel=False leaves it open."""
+    v = viewer_factory(FakeSessions())
+    c = WsClient(v.port)
+    try:
+        _, m = c.wait_for(lambda m: m.get("type") == "ThemeConfigurationMessage")
+        assert m["control_width"] == "small"
+        _, m = c.wait_for(lambda m: m.get("type") == "GuiSetPanelCollapsedMessage")
+        assert m["uuid"] == "viser-control-panel" and m["collapsed"] is True
+        c.gui_uuid("alpha")
+    finally:
+        c.close()
+    opened = Viewer3D(FakeSessions(), port=0, minimize_panel=False)
+    c = WsClient(opened.port)
+    try:
+        c.gui_uuid("alpha")
+        time.sleep(0.1)
+        assert not any(m.get("type") == "GuiSetPanelCollapsedMessage" and m.get("collapsed")
+                       for _, m in c.snapshot())
+    finally:
+        c.close()
+        opened.stop()
+
+
 def test_foreign_origin_is_closed(viewer_factory: Any) -> None:
     sessions = FakeSessions()
     v = viewer_factory(sessions)
@@ -628,7 +669,7 @@ def test_drives_the_real_session_manager() -> None:
     from exoassist.service.config import ServiceConfig
     from exoassist.service.schema import SessionCreate
     from exoassist.service.sessions import SessionManager
-    from exoassist.service.viewer3d import ManagerSource
+    from exoassist.service.viewer3d_source import ManagerSource
 
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, daemon=True)
@@ -716,6 +757,12 @@ def test_in_headless_chromium(viewer_factory: Any) -> None:
                 return label.locator("xpath=ancestor::div[.//input[@type='text']][1]").locator("input[type=text]").first
 
             page.goto(f"http://127.0.0.1:{open_view.port}/")
+            # The panel starts minimized (the scene stays visible in the page's small iframe);
+            # its bar's expand button opens it.
+            expand = page.get_by_role("button", name="Expand panel").first
+            expand.wait_for(timeout=30000)
+            assert not page.locator("label", has_text="alpha").first.is_visible()
+            expand.click(force=True)
             box = alpha_box()
             assert box.input_value() == "0.5" and box.is_enabled()
             # force: the WebGL canvas keeps software rendering busy, so skip actionability waits.
@@ -727,6 +774,7 @@ def test_in_headless_chromium(viewer_factory: Any) -> None:
             page.close()
             page = browser.new_page(viewport={"width": 800, "height": 500})
             page.goto(f"http://127.0.0.1:{locked_view.port}/")
+            page.get_by_role("button", name="Expand panel").first.click(force=True, timeout=30000)
             box = alpha_box()
             assert page.locator("[role=slider][aria-valuenow='0.5']").first.get_attribute("aria-disabled") == "true"
             box.fill("0.9", force=True)
@@ -797,7 +845,7 @@ def test_manager_source_gives_up_when_closed() -> None:
     """A hop to a blocked manager loop ends as soon as the view stops (not after the timeout)."""
     import asyncio
 
-    from exoassist.service.viewer3d import ManagerSource
+    from exoassist.service.viewer3d_source import ManagerSource
 
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, daemon=True)

@@ -31,23 +31,28 @@ Who may change anything
     client must wait :data:`RETRY_DELAY` seconds before the next one is even compared.  A
     websocket whose ``Origin`` is not the viewer's own host is closed.
 
-The sessions are reached only through :class:`SessionSource` (the few methods this view
-needs); :func:`start_viewer` wraps the service's session manager in one.  Every change is
-checked against the wire schema (:class:`~.schema.SessionPatch`) before it is sent on.
+The panel
+    viser's control panel starts narrow and minimized to its title bar (its **+** opens it):
+    in the page's small iframe the linkage stays visible and the page's own controls are the
+    main ones.
+
+The sessions are reached only through :class:`~.viewer3d_source.SessionSource` (the few
+methods this view needs); :func:`start_viewer` wraps the service's session manager in a
+:class:`~.viewer3d_source.ManagerSource`.  The handshake (cookies, origin, token comparison)
+is read by :mod:`.viewer3d_source` too; this module builds the GUI and follows the sessions.
+Every change is checked against the wire schema (:class:`~.schema.SessionPatch`) before it
+is sent on.
 """
 
 from __future__ import annotations
 
-import hmac
 import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Collection, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from http.cookies import SimpleCookie
-from typing import Any, Protocol, runtime_checkable
-from urllib.parse import unquote, urlsplit
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import viser
 from pydantic import ValidationError
@@ -57,6 +62,34 @@ from ..model.params import Parameters
 from ..model.trajectory import BUILTIN_TRAJECTORIES
 from .schema import SessionPatch
 from .viewer3d_scene import LinkageScene
+from .viewer3d_source import (
+    SESSION_COOKIE,
+    TOKEN_COOKIE,
+    ManagerSource,
+    SessionSource,
+    Snapshot,
+    close_client,
+    cookie_access,
+    foreign_origin,
+    handshake_headers,
+    is_source,
+    token_matches,
+)
+
+__all__ = [
+    "DEFAULT_SESSION",
+    "RETRY_DELAY",
+    "SESSION_COOKIE",
+    "TOKEN_COOKIE",
+    "ManagerSource",
+    "SessionSource",
+    "Snapshot",
+    "Viewer3D",
+    "ViewerHandle",
+    "start_viewer",
+    "stop_viewer",
+    "token_matches",
+]
 
 log = logging.getLogger(__name__)
 
@@ -67,45 +100,11 @@ MAX_RATE = 60.0
 READOUT_PERIOD = 0.1
 #: Wait [s] after a wrong token before another attempt from that client is compared.
 RETRY_DELAY = 1.0
-#: Cookie names the page may set for the viewer (same host, any port).
-TOKEN_COOKIE = "exoassist_token"
-SESSION_COOKIE = "exoassist_session"
 #: Slider ranges: alpha [-] as in the schema; omega [rad/s] within the schema's (0, 20].
 ALPHA_RANGE = (0.0, 1.0, 0.01)
 OMEGA_RANGE = (0.1, 20.0, 0.1)
-
-
-@dataclass(frozen=True)
-class Snapshot:
-    """What the view reads once per tick.
-
-    ids: every session id; states: the flat state of ``GET /api/sessions/{id}`` (keys of
-    :class:`~.schema.SessionState`) of each *watched* session that exists; samples: the newest
-    sample row of each watched session as ``{column: value}`` (COLUMNS keys plus ``run``),
-    absent before its first sample.
-    """
-
-    ids: tuple[str, ...]
-    states: Mapping[str, Mapping[str, Any]]
-    samples: Mapping[str, Mapping[str, float]]
-
-
-class SessionSource(Protocol):
-    """What the 3D view needs from the sessions (all called from the view's own threads).
-
-    ``snapshot(watched)`` is called once per tick; ``patch`` applies a change already checked
-    against :class:`~.schema.SessionPatch` and raises ``ValueError`` (message naming the
-    field) or ``KeyError`` (no such session) when refused, nothing changed; ``reset`` starts a
-    new run; ``params`` are the true model parameters the session simulates (for drawing).
-    """
-
-    def snapshot(self, watched: Collection[str]) -> Snapshot: ...
-
-    def params(self, session_id: str) -> Parameters: ...
-
-    def patch(self, session_id: str, changes: Mapping[str, Any]) -> Any: ...
-
-    def reset(self, session_id: str) -> Any: ...
+#: Width of viser's control panel (its theme setting: "small", "medium" or "large").
+PANEL_WIDTH: Literal["small", "medium", "large"] = "small"
 
 
 @runtime_checkable
@@ -115,66 +114,6 @@ class ViewerHandle(Protocol):
     port: int
 
     def stop(self) -> None: ...
-
-
-def token_matches(given: str | None, token: str | None) -> bool:
-    """True if no token is configured, or ``given`` equals it (constant-time comparison)."""
-    if token is None:
-        return True
-    if not given:
-        return False
-    return hmac.compare_digest(given.encode("utf-8", "surrogatepass"), token.encode("utf-8"))
-
-
-# ----------------------------------------------------------------------------------------
-# The websocket handshake.  viser 1.1.1 has no public accessor for a client's handshake
-# request; we read it from its websocket server's live connections (tested in
-# tests/test_viewer3d.py, so a viser upgrade that moves it fails loudly).
-
-
-def _handshake_headers(server: viser.ViserServer, client_id: int) -> Mapping[str, str] | None:
-    ws = getattr(server, "_websock_server", None)
-    conns = getattr(ws, "_live_connections", None)
-    conn = conns.get(client_id) if isinstance(conns, dict) else None
-    request = getattr(conn, "request", None)
-    headers = getattr(request, "headers", None)
-    return headers if headers is not None else None
-
-
-def _close_client(server: viser.ViserServer, client_id: int, reason: str) -> None:
-    ws = getattr(server, "_websock_server", None)
-    conns = getattr(ws, "_live_connections", None)
-    conn = conns.get(client_id) if isinstance(conns, dict) else None
-    if conn is None:
-        return
-    import asyncio
-
-    asyncio.run_coroutine_threadsafe(conn.close(1008, reason), server.get_event_loop())
-
-
-def _cookies(headers: Mapping[str, str] | None) -> dict[str, str]:
-    if not headers:
-        return {}
-    jar = SimpleCookie()
-    try:
-        jar.load(headers.get("Cookie", "") or "")
-    except Exception:  # a malformed cookie header is simply ignored
-        return {}
-    return {k: m.value for k, m in jar.items()}
-
-
-def _foreign_origin(headers: Mapping[str, str] | None) -> bool:
-    """True if the handshake came from a page on another host:port than the viewer's own."""
-    if not headers:
-        return False
-    origin = headers.get("Origin")
-    if origin is None:
-        return False  # not a browser (browsers always send Origin on websockets)
-    host = headers.get("Host", "")
-    return urlsplit(origin).netloc.lower() != host.lower()
-
-
-# ----------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -208,10 +147,14 @@ def _readout(state: Mapping[str, Any] | None, sample: Mapping[str, float] | None
 
 
 class Viewer3D:
-    """The viser server, its per-client GUIs and the ticker that follows the sessions."""
+    """The viser server, its per-client GUIs and the ticker that follows the sessions.
+
+    ``rate`` [Hz] bounds the scene updates; ``minimize_panel`` starts viser's control panel
+    minimized to its title bar (for the page's iframe) instead of open.
+    """
 
     def __init__(self, source: SessionSource, port: int, host: str = "127.0.0.1", token: str | None = None,
-                 rate: float = 30.0) -> None:
+                 rate: float = 30.0, minimize_panel: bool = True) -> None:
         if isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0 < rate <= MAX_RATE:
             raise ValueError(f"rate must lie in (0, {MAX_RATE:g}] Hz, got {rate!r}")
         self.source = source
@@ -231,6 +174,12 @@ class Viewer3D:
         # plane behind it (+x), then the frame upright.
         self.server.initial_camera.position = (-0.75, 0.45, 0.05)
         self.server.initial_camera.look_at = (0.0, 0.0, -0.22)
+        # In the page's iframe the scene is small and the page's own controls are the main
+        # ones: the panel starts narrow and minimized to its title bar (one click opens it),
+        # so the linkage stays visible.  Server-scoped, so every client (and late joiners) gets it.
+        self.server.gui.configure_theme(control_width=PANEL_WIDTH, show_share_button=False)
+        if minimize_panel:
+            self.server.gui.main_panel.minimize()
         self.shared = LinkageScene(self.server.scene, self._params(DEFAULT_SESSION))
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
@@ -327,18 +276,13 @@ class Viewer3D:
     # -- clients ---------------------------------------------------------------------------
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        headers = _handshake_headers(self.server, client.client_id)
-        if _foreign_origin(headers):
+        headers = handshake_headers(self.server, client.client_id)
+        if foreign_origin(headers):
             log.warning("3D view: closing client %s from foreign origin %r", client.client_id,
                         (headers or {}).get("Origin"))
-            _close_client(self.server, client.client_id, "foreign origin")
+            close_client(self.server, client.client_id, "foreign origin")
             return
-        cookies = _cookies(headers)
-        given = cookies.get(TOKEN_COOKIE)
-        # The page may percent-encode the value (encodeURIComponent); either form counts.
-        authorized = self.token is None or token_matches(given, self.token) or (
-            given is not None and token_matches(unquote(given), self.token))
-        wanted = unquote(cookies.get(SESSION_COOKIE, DEFAULT_SESSION))
+        authorized, wanted = cookie_access(headers, self.token, DEFAULT_SESSION)
         snap = self.source.snapshot({DEFAULT_SESSION, wanted})
         view = _ClientView(client, DEFAULT_SESSION, authorized)
         with self._lock:
@@ -573,117 +517,6 @@ class Viewer3D:
             return self._clients[client_id].authorized
 
 
-# ----------------------------------------------------------------------------------------
-# The service's session manager as a SessionSource.
-
-
-class ManagerSource:
-    """:class:`SessionSource` over :class:`~.sessions.SessionManager` (public API only).
-
-    The manager lives on its event loop (``manager.loop``); every call is run there with
-    :func:`asyncio.run_coroutine_threadsafe` and awaited from the view's threads, one hop per
-    tick.  Reading a watched session goes through ``manager.get`` (so a session watched in
-    the 3D view is not idle); the session list is refreshed every ``ids_period`` seconds.
-    The manager's Conflict / LimitReached / timeouts are reported as ``ValueError``.
-    """
-
-    def __init__(self, manager: Any, params: Parameters | None = None, timeout: float = 10.0,
-                 ids_period: float = 0.5) -> None:
-        from ..model.params import load_parameters
-
-        self.manager = manager
-        self._params = params if params is not None else load_parameters()
-        self.timeout = timeout
-        self.ids_period = ids_period
-        self._ids: tuple[str, ...] = ()
-        self._ids_at = -math.inf
-        self._closed = threading.Event()
-
-    def close(self) -> None:
-        """Give up any wait for the manager (the viewer is stopping)."""
-        self._closed.set()
-
-    def _run(self, make: Callable[[], Any]) -> Any:
-        """Run the coroutine ``make()`` on the manager's loop and wait for its result."""
-        import asyncio
-
-        if self._closed.is_set():
-            raise ValueError("the 3D view is stopping")
-        loop = self.manager.loop
-        if loop is None:
-            raise ValueError("the session manager is not running")
-        try:
-            running = asyncio.get_running_loop()
-        except RuntimeError:
-            running = None
-        if running is loop:
-            raise RuntimeError("ManagerSource must not be called on the manager's own event loop")
-        fut = asyncio.run_coroutine_threadsafe(make(), loop)
-        deadline = time.monotonic() + self.timeout
-        while True:
-            try:
-                return fut.result(0.05)
-            except TimeoutError:
-                if self._closed.is_set() or time.monotonic() >= deadline:
-                    fut.cancel()
-                    why = "the 3D view is stopping" if self._closed.is_set() else \
-                        f"the server did not answer within {self.timeout:g} s"
-                    raise ValueError(why) from None
-
-    def snapshot(self, watched: Collection[str]) -> Snapshot:
-        from ..sim.columns import COLUMNS
-
-        m = self.manager
-        now = time.monotonic()
-        refresh_ids = now - self._ids_at >= self.ids_period
-
-        async def snap() -> Snapshot:
-            ids = tuple(st.id for st in m.list()) if refresh_ids else self._ids
-            states: dict[str, Mapping[str, Any]] = {}
-            samples: dict[str, Mapping[str, float]] = {}
-            for sid in watched:
-                if sid not in m:
-                    continue
-                states[sid] = m.get(sid).model_dump()
-                buf = m.buffer(sid)
-                if buf.end > buf.start:
-                    row = buf.read(buf.end - 1, buf.end)[0]
-                    sample = {c: float(x) for c, x in zip(COLUMNS, row, strict=True)}
-                    sample["run"] = float(buf.run)
-                    samples[sid] = sample
-            return Snapshot(ids, states, samples)
-
-        out: Snapshot = self._run(snap)
-        if refresh_ids:
-            self._ids, self._ids_at = out.ids, now
-        # A watched session that exists but is newer than the cached list: list it at once.
-        missing = [sid for sid in out.states if sid not in out.ids]
-        if missing:
-            out = Snapshot((*out.ids, *missing), out.states, out.samples)
-            self._ids = out.ids
-        return out
-
-    def params(self, session_id: str) -> Parameters:
-        """Every session simulates the service's one parameter file."""
-        return self._params
-
-    def patch(self, session_id: str, changes: Mapping[str, Any]) -> Any:
-        try:
-            return self._run(lambda: self.manager.patch(session_id, dict(changes)))
-        except (ValueError, KeyError):
-            raise
-        except RuntimeError as exc:  # Conflict, LimitReached
-            raise ValueError(str(exc)) from None
-
-    def reset(self, session_id: str) -> Any:
-        try:
-            return self._run(lambda: self.manager.reset(session_id))
-        except (ValueError, KeyError):
-            raise
-        except RuntimeError as exc:
-            raise ValueError(str(exc)) from None
-
-
 _started: list[Viewer3D] = []
 _started_lock = threading.Lock()
 
@@ -700,7 +533,7 @@ def start_viewer(manager: Any, port: int, host: str = "127.0.0.1", token: str | 
     """
     if not isinstance(host, str) or not host:
         raise ValueError(f"host must be a host name or address, got {host!r}")
-    source = manager if _is_source(manager) else ManagerSource(manager)
+    source = manager if is_source(manager) else ManagerSource(manager)
     viewer = Viewer3D(source, port=port, host=host, token=token, rate=rate)
     with _started_lock:
         _started.append(viewer)
@@ -714,7 +547,3 @@ def stop_viewer() -> None:
         _started.clear()
     for v in viewers:
         v.stop()
-
-
-def _is_source(obj: Any) -> bool:
-    return all(callable(getattr(obj, m, None)) for m in ("snapshot", "params", "patch", "reset"))
