@@ -23,6 +23,7 @@ import pytest
 
 from _live_server import LiveServer, arun, free_port, live
 from exoassist.control import controller_names
+from exoassist.model.params import DEFAULT_PARAMS_PATH, load_parameters
 from exoassist.service.schema import WIRE_MODELS, wire_json_schema
 from exoassist.sim.columns import COLUMNS
 
@@ -62,7 +63,8 @@ def test_health_docs_and_schema(srv: LiveServer) -> None:
     assert served == json.loads(json.dumps(schema))
     for m in WIRE_MODELS:
         assert m.__name__ in schema["$defs"]
-    for name in ("ClientMessage", "ServerMessage", "SessionState", "SamplesMessage"):
+    for name in ("ClientMessage", "ServerMessage", "SessionState", "SamplesMessage", "RunSummary", "RunDetail",
+                 "SettingsChange"):
         assert name in schema["$defs"]
     assert schema["$defs"]["SessionPatch"]["additionalProperties"] is False
     assert set(schema["$defs"]["SampleColumns"]["required"]) == set(COLUMNS)
@@ -80,8 +82,11 @@ def test_default_session_runs_in_real_time(srv: LiveServer) -> None:
     assert a["status"] == "running" and b["run"] == a["run"]
     assert 0.8 * wall < b["t"] - a["t"] < 1.2 * wall + 0.1
     expected = {"id", "controller", "trajectory", "omega", "alpha", "controller_params", "mismatch", "speed",
-                "paused", "t", "run", "status", "error", "events"}
+                "paused", "t", "run", "status", "error", "events", "F_m_min", "F_m_max"}
     assert set(a) == expected
+    # The force limits are the plant's, from the parameter file (the paper's +-1500 N).
+    params = load_parameters(DEFAULT_PARAMS_PATH)
+    assert (a["F_m_min"], a["F_m_max"]) == (params.F_m_min, params.F_m_max) == (-1500.0, 1500.0)
     assert a["controller"] == ("nmpc" if "nmpc" in controller_names() else "none")
 
 
@@ -184,6 +189,7 @@ BAD_CHANGES: list[tuple[dict[str, Any], str]] = [
     ({"mismatch": {"nope": 0.1}}, "mismatch"),
     ({"mismatch": {"m_p": 0.95}}, "mismatch"),
     ({"mismatch": {"F_m_max": 0.1}}, "mismatch"),
+    ({"F_m_max": 2000.0}, "F_m_max"),  # the limits are read-only: not a setting
     ({"controller_params": {"no_such_field": 1.0}}, "controller_params"),
     ({"controller_params": [1, 2]}, "controller_params"),
 ]

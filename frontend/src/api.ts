@@ -5,7 +5,7 @@
  * dialog once and retries with the token entered. Errors become ApiError with a readable
  * message naming the field the server complained about.
  */
-import type { SessionCreate, SessionPatch, SessionState } from "./generated/wire";
+import type { RunDetail, RunSummary, SessionCreate, SessionPatch, SessionState } from "./generated/wire";
 import { askToken, getToken } from "./token";
 
 export class ApiError extends Error {
@@ -78,8 +78,8 @@ export const api = {
   remove: (id: string) => send("DELETE", `/api/sessions/${encodeURIComponent(id)}`),
   reset: (id: string) => send("POST", `/api/sessions/${encodeURIComponent(id)}/reset`),
   step: (id: string) => send("POST", `/api/sessions/${encodeURIComponent(id)}/step`),
-  runs: () => send("GET", "/api/runs") as Promise<unknown>,
-  run: (id: string | number) => send("GET", `/api/runs/${encodeURIComponent(String(id))}`) as Promise<unknown>,
+  runs: () => send("GET", "/api/runs") as Promise<RunSummary[]>,
+  run: (id: string | number) => send("GET", `/api/runs/${encodeURIComponent(String(id))}`) as Promise<RunDetail>,
   exportUrl: (id: string) => `/api/sessions/${encodeURIComponent(id)}/export.csv`,
   runCsvUrl: (id: string | number) => `/api/runs/${encodeURIComponent(String(id))}/export.csv`,
 };

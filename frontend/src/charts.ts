@@ -7,7 +7,7 @@
  * two points per pixel column, into reused Float64Arrays that every chart shares.
  */
 import uPlot from "uplot";
-import { type Column, DEFAULT_F_M_LIMITS } from "./columns";
+import { type Column, type ForceLimits, forceLimits } from "./columns";
 import type { ColumnRing } from "./ring";
 
 interface SeriesSpec {
@@ -89,8 +89,11 @@ export class LiveCharts {
   private raf = 0;
   private lastDraw = 0;
   windowSeconds = 10;
-  /** Saturation limits drawn on the F_m chart [N]; the paper's, unless the server says otherwise. */
-  limits: { min: number; max: number } = { ...DEFAULT_F_M_LIMITS };
+  /**
+   * Saturation limits drawn on the F_m chart [N]: the session state's F_m_min / F_m_max once one
+   * arrived (setLimits), the documented fallback before. Read at every draw.
+   */
+  private limits: ForceLimits = forceLimits(null);
   /** Points drawn in the last frame (exposed for tests as data-points on each chart). */
   points = 0;
   frames = 0;
@@ -124,7 +127,6 @@ export class LiveCharts {
     holder.setAttribute("aria-label", `${spec.title}, live chart over the time window`);
     card.appendChild(holder);
     this.root.appendChild(card);
-    const limits = this.limits;
     const isMotor = spec.id === "motor";
     const opts: uPlot.Options = {
       width: Math.max(200, holder.clientWidth || 600),
@@ -137,8 +139,8 @@ export class LiveCharts {
         y: isMotor
           ? {
               range: (_u, lo, hi) => {
-                const a = Math.min(lo, limits.min);
-                const b = Math.max(hi, limits.max);
+                const a = Math.min(lo, this.limits.min);
+                const b = Math.max(hi, this.limits.max);
                 const pad = 0.06 * (b - a || 1);
                 return [a - pad, b + pad];
               },
@@ -172,6 +174,7 @@ export class LiveCharts {
         ? {
             draw: [
               (u: uPlot) => {
+                const limits = this.limits;
                 const ctx = u.ctx;
                 ctx.save();
                 ctx.strokeStyle = "#b91c1c";
@@ -193,6 +196,10 @@ export class LiveCharts {
                   ctx.fillText(`${name} = ${v} N`, u.bbox.left + 6 * devicePixelRatio, y + (v > 0 ? 13 : -5) * devicePixelRatio);
                 }
                 ctx.restore();
+                // What was drawn, for tests and tools: the limit lines' values [N] and their source.
+                if (card.dataset.fmMin !== String(limits.min)) card.dataset.fmMin = String(limits.min);
+                if (card.dataset.fmMax !== String(limits.max)) card.dataset.fmMax = String(limits.max);
+                if (card.dataset.limits !== limits.source) card.dataset.limits = limits.source;
               },
             ],
           }
@@ -201,6 +208,14 @@ export class LiveCharts {
     const empty: uPlot.AlignedData = [new Float64Array(0), ...spec.series.map(() => new Float64Array(0))];
     const plot = new uPlot(opts, empty, holder);
     return { spec, plot, el: card };
+  }
+
+  /** Draw the F_m chart's saturation lines at `limits` [N] (a session state's; see forceLimits). */
+  setLimits(limits: ForceLimits): void {
+    const cur = this.limits;
+    if (limits.min === cur.min && limits.max === cur.max && limits.source === cur.source) return;
+    this.limits = { ...limits };
+    this.markDirty();
   }
 
   private resize(): void {

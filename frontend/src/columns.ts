@@ -24,9 +24,30 @@ export const UNITS: Record<Column, string> = {
   tau_h: "N·m",
 };
 
+/** Motor force saturation limits [N] and where they came from. */
+export interface ForceLimits {
+  min: number;
+  max: number;
+  /** "state": the session's F_m_min / F_m_max (SessionState); "fallback": DEFAULT_F_M_LIMITS. */
+  source: "state" | "fallback";
+}
+
 /**
- * Motor force saturation limits [N] drawn on the F_m chart: the paper's F_m_min / F_m_max
- * (Sec. V), also the values of models/fum_physio.toml. Neither the session state nor
- * /api/health carries them (yet); when /api/health names F_m_min and F_m_max the page uses those.
+ * Fallback motor force saturation limits [N] for the F_m chart, used only until the first
+ * session state arrives (SessionState.F_m_min / F_m_max are the real ones): the paper's
+ * values (Sec. V), also those of models/fum_physio.toml.
  */
 export const DEFAULT_F_M_LIMITS = { min: -1500, max: 1500 } as const;
+
+/**
+ * The limits [N] a session state carries, or the fallback when there is no state yet or its
+ * limits are unusable (not finite numbers with min < max).
+ */
+export function forceLimits(state: { F_m_min?: unknown; F_m_max?: unknown } | null | undefined): ForceLimits {
+  const min = state?.F_m_min;
+  const max = state?.F_m_max;
+  if (typeof min === "number" && typeof max === "number" && Number.isFinite(min) && Number.isFinite(max) && min < max) {
+    return { min, max, source: "state" };
+  }
+  return { ...DEFAULT_F_M_LIMITS, source: "fallback" };
+}

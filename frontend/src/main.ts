@@ -6,7 +6,7 @@ import "uplot/dist/uPlot.min.css";
 import "./styles.css";
 import { ApiError, api } from "./api";
 import { LiveCharts } from "./charts";
-import { COLUMNS } from "./columns";
+import { COLUMNS, forceLimits } from "./columns";
 import { ContiguityChecker, overlapMatches } from "./contiguity";
 import { Controls } from "./controls";
 import type { ControllerInfo, SessionState } from "./generated/wire";
@@ -154,10 +154,6 @@ class Dashboard {
       } catch {
         // server away: the stream shows it; ask again below
       }
-      const limits = { min: info.F_m_min, max: info.F_m_max };
-      if (typeof limits.min === "number" && typeof limits.max === "number" && limits.min < limits.max) {
-        this.charts.limits = { min: limits.min, max: limits.max };
-      }
       const url = viewerUrl(location, info);
       if (url !== null) {
         this.viewer = url;
@@ -303,6 +299,7 @@ class Dashboard {
       if (this.ring.length > 0 && s.run === this.checker.currentRun && s.t < this.ring.last("t")) this.checker.forget();
     }
     this.state = s;
+    this.charts.setLimits(forceLimits(s));
     this.controls.apply(s);
     $("sim-t").textContent = fmt(s.t, 2);
     $("run-no").textContent = String(s.run);

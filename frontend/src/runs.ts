@@ -5,20 +5,10 @@
 import uPlot from "uplot";
 import { api } from "./api";
 import { COLUMNS, type Column } from "./columns";
+import type { RunSummary } from "./generated/wire";
 
-/** One recorded run as listed by GET /api/runs (backend/exoassist/service/runs_api.py RunSummary). */
-export interface RunSummary {
-  id: number;
-  session: string;
-  status: "running" | "finished" | "stopped" | "interrupted";
-  started_at: number; // Unix s
-  ended_at: number | null;
-  updated_at: number;
-  settings: Record<string, unknown>;
-  metrics: Record<string, number>;
-  n_samples: number;
-  t_end: number | null; // s
-}
+/** One recorded run as listed by GET /api/runs (generated from the schema's RunSummary). */
+export type { RunSummary };
 
 export type RunData = Record<Column, Float64Array>;
 
@@ -158,7 +148,7 @@ export class RunsPanel {
 
   async refresh(): Promise<void> {
     try {
-      const list = (await api.runs()) as RunSummary[];
+      const list = await api.runs();
       if (!Array.isArray(list)) throw new Error("unexpected runs list");
       this.runs = list;
       this.render();

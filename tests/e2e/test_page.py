@@ -75,6 +75,14 @@ def test_charts_update_and_alpha_control_changes_F_sr(server: Any, new_page: Cal
     wait_live(page)
     assert page.locator("#chart-force canvas").count() == 1
 
+    # The F_m chart's saturation lines are drawn at the limits the session state carries.
+    state = server.api("GET", "/api/sessions/default").json()
+    assert state["F_m_min"] < 0 < state["F_m_max"], state
+    page.wait_for_selector("#chart-motor[data-limits=state]", timeout=5_000)
+    motor = page.locator("#chart-motor")
+    drawn = (float(motor.get_attribute("data-fm-min")), float(motor.get_attribute("data-fm-max")))
+    assert drawn == (state["F_m_min"], state["F_m_max"]), (drawn, state)
+
     # The charts update: received samples and the simulation time grow, the charts hold points.
     n1, t1 = number(page, "samples-received"), number(page, "sim-t")
     page.wait_for_timeout(1500)

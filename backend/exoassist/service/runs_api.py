@@ -18,12 +18,14 @@ sample recorded before the request.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request
 from fastapi.responses import StreamingResponse
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel
 
+# The response models live with the rest of the wire schema (and so reach wire.ts).
+from .schema import RunDetail, RunSummary, SettingsChange
 from .store import RunStore, StoreError, UnknownRunError
 
 router = APIRouter(prefix="/api/runs", tags=["runs"])
@@ -31,42 +33,7 @@ router = APIRouter(prefix="/api/runs", tags=["runs"])
 #: Largest run id accepted (SQLite's INTEGER); larger or < 1 -> 422.
 MAX_RUN_ID = 2**63 - 1
 
-
-class RunSummary(BaseModel):
-    """One recorded run (times: Unix s; t_end: simulation s)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    id: int = Field(description="run id")
-    session: str = Field(description="id of the session that recorded it")
-    status: Literal["running", "finished", "stopped", "interrupted"] = Field(
-        description="running: being recorded; finished: ended by a reset or delete; stopped: open at a clean "
-                    "shutdown; interrupted: the server died while recording (samples kept up to the last commit)")
-    started_at: float = Field(description="Unix time of the start [s]")
-    ended_at: float | None = Field(description="Unix time of the end [s]; null while running or if interrupted")
-    updated_at: float = Field(description="Unix time of the last stored change [s]")
-    settings: dict[str, Any] = Field(description="the session's settings at the start of the run")
-    metrics: dict[str, float | int] = Field(
-        description="n_samples, t_end [s], rms_error [N], max_abs_error [N], ise [N^2 s], max_abs_F_m [N], "
-                    "rms_tau_h [N m], rms_tau_req [N m], effort_saved (1 - rms_tau_h/rms_tau_req), from the "
-                    "stored samples; plus any counters the session recorded")
-    n_samples: int = Field(description="samples stored")
-    t_end: float | None = Field(description="simulation time of the last stored sample [s]")
-
-
-class SettingsChange(BaseModel):
-    """A settings change and the simulation time [s] from which it applied."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    t: float
-    settings: dict[str, Any]
-
-
-class RunDetail(RunSummary):
-    """A run with its settings changes in order."""
-
-    settings_history: list[SettingsChange]
+__all__ = ["RunDetail", "RunSummary", "SettingsChange", "get_store", "router"]
 
 
 class ErrorBody(BaseModel):

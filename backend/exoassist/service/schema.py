@@ -112,6 +112,10 @@ class SessionState(Wire):
     status: Literal["running", "paused", "error"]
     error: str | None = None
     events: dict[str, float] = Field(description="the controller's counters (fallbacks, iterations, ...)")
+    F_m_min: float = Field(description="lower motor force saturation limit F_m_min of the session's plant [N] "
+                                       "(read-only: from the model parameters, not a setting)")
+    F_m_max: float = Field(description="upper motor force saturation limit F_m_max of the session's plant [N] "
+                                       "(read-only: from the model parameters, not a setting)")
 
 
 class ControllerField(Wire):
@@ -200,10 +204,51 @@ class ErrorResponse(Wire):
     detail: list[ErrorItem] | str
 
 
+class RunSummary(BaseModel):
+    """GET /api/runs item: one recorded run (times: Unix s; t_end: simulation s).
+
+    Response-only: closed (no unknown fields) but not strict, so an integral number the store
+    holds where a float is meant is accepted.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    id: int = Field(description="run id")
+    session: str = Field(description="id of the session that recorded it")
+    status: Literal["running", "finished", "stopped", "interrupted"] = Field(
+        description="running: being recorded; finished: ended by a reset or delete; stopped: open at a clean "
+                    "shutdown; interrupted: the server died while recording (samples kept up to the last commit)")
+    started_at: float = Field(description="Unix time of the start [s]")
+    ended_at: float | None = Field(description="Unix time of the end [s]; null while running or if interrupted")
+    updated_at: float = Field(description="Unix time of the last stored change [s]")
+    settings: dict[str, Any] = Field(description="the session's settings at the start of the run")
+    metrics: dict[str, float | int] = Field(
+        description="n_samples, t_end [s], rms_error [N], max_abs_error [N], ise [N^2 s], max_abs_F_m [N], "
+                    "rms_tau_h [N m], rms_tau_req [N m], effort_saved (1 - rms_tau_h/rms_tau_req), from the "
+                    "stored samples; plus any counters the session recorded")
+    n_samples: int = Field(description="samples stored")
+    t_end: float | None = Field(description="simulation time of the last stored sample [s]")
+
+
+class SettingsChange(BaseModel):
+    """A settings change and the simulation time [s] from which it applied."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    t: float = Field(description="simulation time from which the change applied [s]")
+    settings: dict[str, Any] = Field(description="the session's settings after the change")
+
+
+class RunDetail(RunSummary):
+    """GET /api/runs/{id}: a run with its settings changes in order."""
+
+    settings_history: list[SettingsChange]
+
+
 WIRE_MODELS: tuple[type[BaseModel], ...] = (
     Health, SessionCreate, SessionPatch, SessionCreated, SessionState, ControllerField, ControllerInfo,
     SampleColumns, SamplesMessage, StateMessage, ErrorMessage, PatchMessage, ResetMessage, StepMessage,
-    ErrorItem, ErrorResponse,
+    ErrorItem, ErrorResponse, RunSummary, SettingsChange, RunDetail,
 )
 
 

@@ -52,7 +52,7 @@ from .buffer import RunBuffer
 from .config import ServiceConfig
 from .engine import Cmd, Result, Worker, WorkerDied, make_worker
 from .schema import SessionCreate, SessionPatch, SessionState
-from .spec import SimSpec, SpecError, check_controller, parameters
+from .spec import SimSpec, SpecError, check_controller, force_limits
 
 log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
@@ -173,13 +173,16 @@ class Session:
     def __post_init__(self) -> None:
         self.buffer = RunBuffer(self.run, self.capacity)
 
-    def state(self, control_period: float) -> SessionState:
+    def state(self, config: ServiceConfig) -> SessionState:
         s = self.settings
+        F_m_min, F_m_max = force_limits(s.spec(config))
+        control_period = config.control_period
         return SessionState(
             id=self.id, controller=s.controller, trajectory=s.trajectory, omega=s.omega,  # type: ignore[arg-type]
             alpha=s.alpha, controller_params=dict(s.controller_params), mismatch=dict(s.mismatch),
             speed=s.speed, paused=s.paused, t=self.buffer.end * control_period, run=self.run,
-            status=self.status, error=self.error, events=dict(self.events))
+            status=self.status, error=self.error, events=dict(self.events),
+            F_m_min=F_m_min, F_m_max=F_m_max)
 
 
 def _settings_from_create(body: SessionCreate) -> Settings:
@@ -297,12 +300,12 @@ class SessionManager:
     # ------------------------------------------------------------------ public API
 
     def list(self) -> builtins.list[SessionState]:
-        return [s.state(self.config.control_period) for s in self._sessions.values()]
+        return [s.state(self.config) for s in self._sessions.values()]
 
     def get(self, sid: str) -> SessionState:
         s = self._get(sid)
         s.last_active = time.monotonic()
-        return s.state(self.config.control_period)
+        return s.state(self.config)
 
     def __contains__(self, sid: object) -> bool:
         return sid in self._sessions
@@ -362,7 +365,7 @@ class SessionManager:
                         self._apply_settings(s, new, new_run=mode == "build", events=res.events)
                         # t here is the first sample with the new settings (the due steps that
                         # follow in the same worker call come after it)
-                        applied.append(s.state(self.config.control_period))
+                        applied.append(s.state(self.config))
 
                 res = await self._submit(s, cmd, apply)
                 if not res.ok:
@@ -374,7 +377,7 @@ class SessionManager:
                     return applied[0]
             elif new != s.settings:
                 self._apply_settings(s, new, new_run=False, events=None)
-            return s.state(self.config.control_period)
+            return s.state(self.config)
 
     async def reset(self, sid: str) -> SessionState:
         """Start a new run at t = 0 (clears an error)."""
@@ -390,7 +393,7 @@ class SessionManager:
             res = await self._submit(s, Cmd("reset", sid, s.settings.spec(self.config)), apply)
             if not res.ok:
                 raise Conflict(f"reset failed: {res.error}")
-            return s.state(self.config.control_period)
+            return s.state(self.config)
 
     async def step(self, sid: str) -> SessionState:
         """One control period of a paused session (409 if it runs or is in error)."""
@@ -404,7 +407,7 @@ class SessionManager:
             s.k_sent += 1
             s.clock = s.k_sent * self.config.control_period
             await self._submit(s, Cmd("step", sid, n=1), lambda r: self._take_rows(s, r))
-            return s.state(self.config.control_period)
+            return s.state(self.config)
 
     async def delete(self, sid: str) -> None:
         s = self._get(sid)
@@ -518,7 +521,7 @@ class SessionManager:
     def _notify_state(self, s: Session) -> None:
         s.events_sent_at = time.monotonic()
         s.events_dirty = False
-        state = s.state(self.config.control_period)
+        state = s.state(self.config)
         for listener in list(s.listeners):
             try:
                 listener.on_state(state)
@@ -529,11 +532,10 @@ class SessionManager:
         if self.recorder is None:
             return
         try:
-            spec = s.settings.spec(self.config)
-            p = parameters(spec.params_path)
             s.record_id = self.recorder.start_run(
                 s.id, {**s.settings.as_dict(), "run": s.run, "control_period": self.config.control_period},
-                control_period=self.config.control_period, F_m_limits=(p.F_m_min, p.F_m_max))
+                control_period=self.config.control_period,
+                F_m_limits=force_limits(s.settings.spec(self.config)))
         except Exception as exc:
             s.record_id = None
             log.error("session %s: cannot record run %d: %s", s.id, s.run, exc)

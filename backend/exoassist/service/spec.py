@@ -129,6 +129,13 @@ def parameters(path: str) -> Parameters:
     return p
 
 
+def force_limits(spec: SimSpec) -> tuple[float, float]:
+    """(F_m_min, F_m_max) [N]: the motor force saturation limits of the plant ``spec`` simulates
+    (its true parameters; a mismatch never touches them)."""
+    p = parameters(spec.params_path)
+    return (p.F_m_min, p.F_m_max)
+
+
 def _config(spec: SimSpec) -> SimulationConfig:
     try:
         params = parameters(spec.params_path)

@@ -24,12 +24,15 @@ export interface Wire {
   Health?: Health;
   PatchMessage?: PatchMessage;
   ResetMessage?: ResetMessage;
+  RunDetail?: RunDetail;
+  RunSummary?: RunSummary;
   SampleColumns?: SampleColumns;
   SamplesMessage?: SamplesMessage;
   SessionCreate?: SessionCreate;
   SessionCreated?: SessionCreated;
   SessionPatch?: SessionPatch;
   SessionState?: SessionState;
+  SettingsChange?: SettingsChange;
   StateMessage?: StateMessage;
   StepMessage?: StepMessage;
   ClientMessage?: ClientMessage;
@@ -142,6 +145,132 @@ export interface SessionPatch {
 export interface ResetMessage {
   type: "reset";
   token?: string | null;
+}
+/**
+ * GET /api/runs/{id}: a run with its settings changes in order.
+ *
+ * This interface was referenced by `Wire`'s JSON-Schema
+ * via the `definition` "RunDetail".
+ */
+export interface RunDetail {
+  /**
+   * run id
+   */
+  id: number;
+  /**
+   * id of the session that recorded it
+   */
+  session: string;
+  /**
+   * running: being recorded; finished: ended by a reset or delete; stopped: open at a clean shutdown; interrupted: the server died while recording (samples kept up to the last commit)
+   */
+  status: "running" | "finished" | "stopped" | "interrupted";
+  /**
+   * Unix time of the start [s]
+   */
+  started_at: number;
+  /**
+   * Unix time of the end [s]; null while running or if interrupted
+   */
+  ended_at: number | null;
+  /**
+   * Unix time of the last stored change [s]
+   */
+  updated_at: number;
+  /**
+   * the session's settings at the start of the run
+   */
+  settings: {
+    [k: string]: unknown | undefined;
+  };
+  /**
+   * n_samples, t_end [s], rms_error [N], max_abs_error [N], ise [N^2 s], max_abs_F_m [N], rms_tau_h [N m], rms_tau_req [N m], effort_saved (1 - rms_tau_h/rms_tau_req), from the stored samples; plus any counters the session recorded
+   */
+  metrics: {
+    [k: string]: number | undefined;
+  };
+  /**
+   * samples stored
+   */
+  n_samples: number;
+  /**
+   * simulation time of the last stored sample [s]
+   */
+  t_end: number | null;
+  settings_history: SettingsChange[];
+}
+/**
+ * A settings change and the simulation time [s] from which it applied.
+ *
+ * This interface was referenced by `Wire`'s JSON-Schema
+ * via the `definition` "SettingsChange".
+ */
+export interface SettingsChange {
+  /**
+   * simulation time from which the change applied [s]
+   */
+  t: number;
+  /**
+   * the session's settings after the change
+   */
+  settings: {
+    [k: string]: unknown | undefined;
+  };
+}
+/**
+ * GET /api/runs item: one recorded run (times: Unix s; t_end: simulation s).
+ *
+ * Response-only: closed (no unknown fields) but not strict, so an integral number the store
+ * holds where a float is meant is accepted.
+ *
+ * This interface was referenced by `Wire`'s JSON-Schema
+ * via the `definition` "RunSummary".
+ */
+export interface RunSummary {
+  /**
+   * run id
+   */
+  id: number;
+  /**
+   * id of the session that recorded it
+   */
+  session: string;
+  /**
+   * running: being recorded; finished: ended by a reset or delete; stopped: open at a clean shutdown; interrupted: the server died while recording (samples kept up to the last commit)
+   */
+  status: "running" | "finished" | "stopped" | "interrupted";
+  /**
+   * Unix time of the start [s]
+   */
+  started_at: number;
+  /**
+   * Unix time of the end [s]; null while running or if interrupted
+   */
+  ended_at: number | null;
+  /**
+   * Unix time of the last stored change [s]
+   */
+  updated_at: number;
+  /**
+   * the session's settings at the start of the run
+   */
+  settings: {
+    [k: string]: unknown | undefined;
+  };
+  /**
+   * n_samples, t_end [s], rms_error [N], max_abs_error [N], ise [N^2 s], max_abs_F_m [N], rms_tau_h [N m], rms_tau_req [N m], effort_saved (1 - rms_tau_h/rms_tau_req), from the stored samples; plus any counters the session recorded
+   */
+  metrics: {
+    [k: string]: number | undefined;
+  };
+  /**
+   * samples stored
+   */
+  n_samples: number;
+  /**
+   * simulation time of the last stored sample [s]
+   */
+  t_end: number | null;
 }
 /**
  * One list per sample column (units: t [s], phi [rad], dphi [rad/s], ddphi [rad/s^2], y_m [m], dy_m [m/s], F_m [N], F_s [N], F_sr [N], error [N], tau_req [N m], tau_e [N m], tau_h [N m]).
@@ -300,6 +429,14 @@ export interface SessionState {
   events: {
     [k: string]: number | undefined;
   };
+  /**
+   * lower motor force saturation limit F_m_min of the session's plant [N] (read-only: from the model parameters, not a setting)
+   */
+  F_m_min: number;
+  /**
+   * upper motor force saturation limit F_m_max of the session's plant [N] (read-only: from the model parameters, not a setting)
+   */
+  F_m_max: number;
 }
 /**
  * This interface was referenced by `Wire`'s JSON-Schema
