@@ -14,12 +14,15 @@ from .base import (
     make_controller,
     param,
 )
+from .fallback import FallbackConfig, FallbackController
 
 __all__ = [
     "ControlContext",
     "Controller",
     "ControllerConfig",
     "ControllerError",
+    "FallbackConfig",
+    "FallbackController",
     "Observation",
     "Preview",
     "choice",

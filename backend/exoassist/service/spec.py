@@ -16,7 +16,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..control import ControllerError, controller_class, controller_names, make_controller
+from ..control import (
+    ControllerError,
+    FallbackConfig,
+    FallbackController,
+    controller_class,
+    controller_names,
+    make_controller,
+)
 from ..control.base import ControlContext
 from ..model.numeric import check_trajectory
 from ..model.params import DEFAULT_PARAMS_PATH, ParameterError, Parameters, load_parameters
@@ -25,6 +32,9 @@ from ..sim import Simulation, SimulationConfig
 from ..sim.simulation import CHECK_HORIZON
 
 log = logging.getLogger(__name__)
+
+#: Wall-time budget of a live controller step, in control periods (beyond it: fallback).
+FALLBACK_BUDGET_PERIODS = 1.0
 
 
 class SpecError(ValueError):
@@ -196,10 +206,17 @@ def build_simulation(spec: SimSpec) -> Simulation:
 
 
 def _controller(spec: SimSpec) -> Any:
+    """The session's controller inside a :class:`FallbackController` (issue 4, faults).
+
+    Every live session's command is guarded the same way: a controller that raises, answers
+    NaN or overruns one control period of wall time is replaced for that sample by its shifted
+    previous plan, then a saturated PID; the events are counted in the session's ``events``.
+    """
     try:
-        return make_controller(spec.controller, spec.controller_params)
+        inner = make_controller(spec.controller, spec.controller_params)
     except ControllerError as exc:
         raise SpecError("controller_params", str(exc)) from None
+    return FallbackController(inner, FallbackConfig(budget_periods=FALLBACK_BUDGET_PERIODS))
 
 
 def swap_controller(sim: Simulation, spec: SimSpec) -> None:
