@@ -31,6 +31,7 @@ from hypothesis import HealthCheck, given, settings
 from _live_server import LiveServer, arun, live, next_of, recv_json, small_config
 from exoassist.control.passive import PassiveController
 from exoassist.service.app import create_app
+from exoassist.sim import Simulation
 from exoassist.sim.columns import COLUMNS
 
 KEYS = ("controller", "trajectory", "omega", "alpha", "controller_params", "mismatch", "speed", "paused", "run")
@@ -312,14 +313,19 @@ def _listeners(manager: Any) -> int:
 # -------------------------------------------------------------------- faults
 
 def test_diverging_simulation_stops_only_its_session(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Fault injection through the real closed loop: the passive controller returns NaN after
-    0.3 s, so Simulation.make_step raises SimulationError (non-finite row).  In-process worker."""
-    real = PassiveController.make_step
+    """Fault injection through the real closed loop: the plant's state turns non-finite on the
+    step to t = 0.3 s, so Simulation.make_step raises SimulationError (non-finite row) there.
+    (A controller answering NaN does not diverge: the session's fallback replaces its command;
+    see tests/test_session_faults.py.)  In-process worker."""
+    real = Simulation._advance
 
-    def diverging(self: PassiveController, obs: Any) -> float:
-        return float("nan") if obs.t >= 0.3 else real(self, obs)
+    def diverging(self: Simulation, F_m: float) -> None:
+        is_bad = getattr(self.controller, "inner", self.controller).name == "none"  # only the `bad` session
+        if is_bad and (self.k + 1) * self.config.control_period >= 0.3 - 1e-9:
+            self.plant.set_state(float("nan"), float("nan"))
+        real(self, F_m)
 
-    monkeypatch.setattr(PassiveController, "make_step", diverging)
+    monkeypatch.setattr(Simulation, "_advance", diverging)
     other = "pid" if "pid" in _names() else "dmc"
     with live(workers=0, default_session=False) as s, s.client() as c:
         bad = c.post("/api/sessions", json={"controller": "none", "trajectory": "I", "alpha": 0.5,
@@ -349,7 +355,7 @@ def test_diverging_simulation_stops_only_its_session(monkeypatch: pytest.MonkeyP
             return error, n_rows
 
         state, n_rows = arun(watch())
-        assert "diverged" in state["error"] and "F_m" in state["error"]
+        assert "diverged" in state["error"] and "y_m=nan" in state["error"]
         assert n_rows == round(0.3 / 0.005)  # every finite sample, none after
         g0 = c.get(f"/api/sessions/{good}").json()
         time.sleep(0.3)

@@ -90,3 +90,23 @@ def test_the_shifted_plan_comes_before_the_pid() -> None:
     later = _events(sim)
     assert first["fallback_plan_steps"] == 1 and first["fallback_pid_steps"] == 0
     assert later["fallback_pid_steps"] > 0
+
+
+def test_a_spring_deflected_beyond_the_linkage_stops_the_simulation() -> None:
+    """A finite but unphysical state (the spring deflected by more than d_1 + d_2) is divergence."""
+    from exoassist.model import equations as eq
+    from exoassist.sim import SimulationError
+
+    sim = _nmpc_session()
+    for _ in range(10):
+        sim.make_step()
+    p = sim.config.params
+    phi = float(sim.config.trajectory.evaluate(np.array([sim.k * T]))[0][0])
+    limit = p.d_1 + p.d_2
+    sim.plant.set_state(float(eq.length_change(p, phi)) + 0.9 * limit, 0.0)
+    sim._measure_now()  # the row of t_k from the state just set
+    sim.make_step()  # 0.9 of the limit: still physical
+    sim.plant.set_state(float(eq.length_change(p, phi)) + 1.1 * limit, 0.0)
+    sim._measure_now()  # the row of t_k from the state just set
+    with pytest.raises(SimulationError, match="deflection"):
+        sim.make_step()
