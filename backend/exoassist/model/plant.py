@@ -119,19 +119,23 @@ def harmonic_motion(t: ca.SX, coeffs: ca.SX, n_harm: int = MAX_HARMONICS) -> tup
     return phi, dphi, ddphi
 
 
-def _row(t: ca.SX, phi: ca.SX, dphi: ca.SX, ddphi: ca.SX, x: ca.SX, alpha: ca.SX, pt: ca.SX, pe: ca.SX) -> ca.SX:
-    """The sample row of :data:`exoassist.sim.columns.COLUMNS` at ``t`` with F_m left 0 (set by the caller)."""
+def _row(t: ca.SX, phi: ca.SX, dphi: ca.SX, ddphi: ca.SX, x: ca.SX, alpha: ca.SX, pt: ca.SX,
+         pe: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """The sample row of :data:`exoassist.sim.columns.COLUMNS` at ``t`` with F_m left 0 (set by the caller),
+    and the spring deflection y_m - Delta L_s [m] (Eq. 10's elastic term over K_s)."""
     F_s, F_sr, tau_req, tau_e, tau_h, _, _ = outputs_function()(phi, dphi, ddphi, x[0], x[1], alpha, pt, pe)
-    return ca.vertcat(t, phi, dphi, ddphi, x[0], x[1], 0.0, F_s, F_sr, F_sr - F_s, tau_req, tau_e, tau_h)
+    row = ca.vertcat(t, phi, dphi, ddphi, x[0], x[1], 0.0, F_s, F_sr, F_sr - F_s, tau_req, tau_e, tau_h)
+    return row, x[0] - eq.length_change(eq.SymbolicParameters(pt), phi)
 
 
 @cache
 def period_function(n_sub: int, h: float, n_harm: int | None) -> ca.Function:
     """The closed loop's plant side of one control period as one Function (one compiled call per period).
 
-    (t, t_next, x, F_m, alpha, p_true, p_est, motion) -> (x_next, row_next, check): the plant of
-    :func:`plant_step_function` from t to t_next with F_m held, then the measured row at t_next
-    (F_m entry 0) and ``check`` = the sum of x_next and the row (non-finite iff any of them is).
+    (t, t_next, x, F_m, alpha, p_true, p_est, motion) -> (x_next, row_next, check, deflection): the plant
+    of :func:`plant_step_function` from t to t_next with F_m held, then the measured row at t_next
+    (F_m entry 0), ``check`` = the sum of x_next and the row (non-finite iff any of them is) and the
+    spring deflection y_m - Delta L_s [m] at t_next.
     ``motion`` is the harmonic coefficient vector (``n_harm`` harmonics used) or, for ``n_harm`` None,
     [phi(n_sub), phi'(n_sub)] at the sub-step ends followed by [phi, phi', phi''] at t_next.
     """
@@ -149,16 +153,17 @@ def period_function(n_sub: int, h: float, n_harm: int | None) -> ca.Function:
         phi_sub, dphi_sub = motion[:n_sub], motion[n_sub : 2 * n_sub]
         phi1, dphi1, ddphi1 = motion[2 * n_sub], motion[2 * n_sub + 1], motion[2 * n_sub + 2]
     x1 = plant_step_function(n_sub, h)(x, F_m, phi_sub, dphi_sub, pt)
-    row = _row(t_next, phi1, dphi1, ddphi1, x1, alpha, pt, pe)
+    row, deflection = _row(t_next, phi1, dphi1, ddphi1, x1, alpha, pt, pe)
     check = ca.sum1(row) + ca.sum1(x1)
     return ca.Function(f"period_{'s' if n_harm is None else f'h{n_harm}_'}{n_sub}", [t, t_next, x, F_m, alpha, pt, pe, motion],
-                       [x1, row, check], ["t", "t_next", "x", "F_m", "alpha", "p_true", "p_est", "motion"],
-                       ["x_next", "row", "check"])
+                       [x1, row, check, deflection], ["t", "t_next", "x", "F_m", "alpha", "p_true", "p_est", "motion"],
+                       ["x_next", "row", "check", "deflection"])
 
 
 @cache
 def measure_function(n_harm: int | None) -> ca.Function:
-    """(t, x, alpha, p_true, p_est, motion) -> (row, check): the measured row at ``t`` (F_m entry 0).
+    """(t, x, alpha, p_true, p_est, motion) -> (row, check, deflection): the measured row at ``t`` (F_m entry 0),
+    its sum (non-finite iff any entry is) and the spring deflection y_m - Delta L_s [m].
 
     ``motion`` is the harmonic coefficient vector (``n_harm`` used) or, for None, [phi, phi', phi''] at ``t``.
     """
@@ -167,9 +172,10 @@ def measure_function(n_harm: int | None) -> ca.Function:
     pt, pe = ca.SX.sym("p_true", 14), ca.SX.sym("p_est", 14)
     motion = ca.SX.sym("motion", 3 if n_harm is None else N_HARMONIC_COEFFS)
     phi, dphi, ddphi = (motion[0], motion[1], motion[2]) if n_harm is None else harmonic_motion(t, motion, n_harm)
-    row = _row(t, phi, dphi, ddphi, x, alpha, pt, pe)
-    return ca.Function(f"measure_{'s' if n_harm is None else f'h{n_harm}'}", [t, x, alpha, pt, pe, motion], [row, ca.sum1(row)],
-                       ["t", "x", "alpha", "p_true", "p_est", "motion"], ["row", "check"])
+    row, deflection = _row(t, phi, dphi, ddphi, x, alpha, pt, pe)
+    return ca.Function(f"measure_{'s' if n_harm is None else f'h{n_harm}'}", [t, x, alpha, pt, pe, motion],
+                       [row, ca.sum1(row), deflection], ["t", "x", "alpha", "p_true", "p_est", "motion"],
+                       ["row", "check", "deflection"])
 
 
 @cache

@@ -15,7 +15,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..control.base import ControlContext, Controller, Observation
-from ..model import equations as eq
 from ..model.compiled import FastFunction, compile_function
 from ..model.numeric import check_trajectory, param_vector, reference_function
 from ..model.params import Parameters
@@ -151,6 +150,7 @@ class Simulation:
         self._measure: FastFunction | None = None
         self._row: list[float] = [0.0] * len(COLUMNS)
         self._check = 0.0
+        self._deflection = 0.0
         #: The spring cannot be compressed or stretched by more than the whole linkage [m].
         self._max_deflection = config.params.d_1 + config.params.d_2
         self._times = np.zeros(self.plant.n_sub + 1)
@@ -231,6 +231,7 @@ class Simulation:
         f.call()
         self._row = f.outputs[0].tolist()
         self._check = float(f.outputs[1][0])
+        self._deflection = float(f.outputs[2][0])
 
     def make_step(self) -> FloatArray:
         """Measure, control, advance one period; return the row for t_k (see COLUMNS)."""
@@ -250,10 +251,9 @@ class Simulation:
         if not math.isfinite(self._check + F_m):
             raise SimulationError(f"non-finite value at t = {row[0]:.3f} s: " + ", ".join(
                 f"{c}={v}" for c, v in zip(COLUMNS, out, strict=True) if not math.isfinite(v)))
-        deflection = row[4] - float(eq.length_change(self.config.params, row[1]))
-        if abs(deflection) > self._max_deflection:
+        if abs(self._deflection) > self._max_deflection:
             raise SimulationError(
-                f"spring deflection y_m - Delta L_s = {deflection:.4g} m at t = {row[0]:.3f} s is beyond the "
+                f"spring deflection y_m - Delta L_s = {self._deflection:.4g} m at t = {row[0]:.3f} s is beyond the "
                 f"physical limit of {self._max_deflection:.4g} m (the linkage length d_1 + d_2)")
         self._advance(F_m)
         self.F_m_prev = F_m
@@ -284,6 +284,7 @@ class Simulation:
         self.plant.set_state(x1[0], x1[1])
         self._row = f.outputs[1].tolist()
         self._check = float(f.outputs[2][0])
+        self._deflection = float(f.outputs[3][0])
 
     def run(self, duration: float) -> FloatArray:
         """Rows for t = 0, T, ... < duration [s], as an (n, len(COLUMNS)) array."""
